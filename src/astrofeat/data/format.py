@@ -137,13 +137,22 @@ def _parse_row(cls, row: dict, where: str):
     return cls(**out)
 
 
+def _cell(v):
+    # repr of a Python float round-trips exactly; numpy scalars would print as 'np.float64(...)'
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v))
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
 def _write_csv(path: Path, cls, rows: Iterable) -> None:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=_fieldnames(cls), lineterminator="\n")
     w.writeheader()
     for r in rows:
         d = asdict(r)
-        w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in d.items()})
+        w.writerow({k: _cell(v) for k, v in d.items()})
     atomic_write_text(path, buf.getvalue())
 
 
