@@ -1,0 +1,88 @@
+"""Typed settings of the evaluation protocol (sec. III-D, V-B). Every field is documented in
+docs/evaluation.md; ``astrofeat evaluate`` accepts any of them as a ``section.key=value`` override."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+
+@dataclass
+class DetectConfig:
+    """Sparse extraction from dense maps (sec. III-D).
+
+    NMS runs on the detection map after a 3x3 box filter; a maximum is kept when the raw detection
+    output there is at least ``detection_threshold``; the survivors are ranked by det * qlt and the
+    top ``N = round(density * h * w)`` over all pyramid levels are kept (``max_features`` caps N).
+    """
+
+    detection_threshold: float = 0.5
+    density: float = 0.001
+    max_features: Optional[int] = None
+    border: int = 16  # pixels of each pyramid level where no feature is detected
+    pyramid: bool = True
+    levels_per_octave: int = 4  # scale factor k = 2^(1/levels_per_octave) (sec. III-C)
+    min_size: int = 128  # shorter side of the smallest pyramid level, pixels
+    max_size: int = 1024  # longer side of the largest pyramid level, pixels
+    max_scale: float = 1.0  # largest level relative to the input image (1 = no upsampling)
+
+
+@dataclass
+class MatchConfig:
+    """Mutual nearest neighbours on descriptor distance (sec. III-D)."""
+
+    mutual: bool = True
+    ratio: Optional[float] = None  # Lowe's ratio test threshold; None = off
+    # scale-restricted matching for pyramid features ([59]); None = on exactly when both feature sets
+    # come from a multi-level image pyramid of a dense extractor
+    scale_restricted: Optional[bool] = None
+    scale_window_levels: float = 0.6  # keep |log s2 - log s1 - d| < window * log(2) / levels_per_octave
+    scale_estimate: str = "mode"  # 'mode' (Gaussian KDE, one level wide) or 'median' of the initial log-ratios
+    levels_per_octave: int = 4
+
+
+@dataclass
+class MetricsConfig:
+    correct_px: float = 5.0  # a match is correct within this distance of the ground truth (sec. III-D)
+
+
+@dataclass
+class PoseConfig:
+    """Pose estimation from matches and 3D points of image 1 (sec. V-B)."""
+
+    enabled: bool = True
+    ransac_px: float = 5.0
+    gt_ransac_px: float = 0.75
+    min_inliers: int = 12  # fewer inliers under ransac_px -> failure
+    max_orientation_error_deg: float = 20.0  # larger -> failure
+    ransac_iterations: int = 10000
+    ransac_confidence: float = 0.9999
+    usac: bool = True  # OpenCV's USAC (MAGSAC++ scoring) where available, else classic RANSAC (AP3P)
+    loss_scale_px: float = 1.0  # delta of the pseudo-Huber loss of the pose-only bundle adjustment, pixels
+    gt_max_points: int = 20000  # ground truth: subsample when more correspondences than this ...
+    gt_target_points: int = 10000  # ... by taking every k = floor(n / gt_target_points)-th one
+
+
+@dataclass
+class SubsetConfig:
+    """Easy/hard split (sec. V-B). rule: 'auto' (light when the dataset varies the Sun, else view),
+    'view', 'light' or 'listed' (dataset.json extra.subsets, e.g. HPatches i_/v_)."""
+
+    rule: str = "auto"
+    view_easy_deg: float = 15.0
+    light_alpha_easy_deg: float = 20.0
+    light_beta_easy_deg: float = 30.0
+
+
+@dataclass
+class EvalConfig:
+    split: Optional[str] = "test"  # None = every pair
+    max_pairs: Optional[int] = None  # evenly spaced subset of the split
+    overwrite: bool = False  # replace cached features made with another configuration
+    plots: bool = True
+    report: bool = True
+    progress: bool = True
+    detect: DetectConfig = field(default_factory=DetectConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    subsets: SubsetConfig = field(default_factory=SubsetConfig)

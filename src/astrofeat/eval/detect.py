@@ -1,0 +1,293 @@
+"""Sparse features from dense network maps (sec. III-D): NMS, threshold, top-N, descriptor sampling,
+multi-scale image pyramid.
+
+The functions here take plain arrays (numpy, or anything ``np.asarray`` accepts, torch tensors on
+the CPU included), so the torch path (:class:`DenseExtractor`) and the ONNX Runtime path share one
+post-processing: an ONNX extractor subclasses :class:`DenseExtractor` and overrides
+:meth:`DenseExtractor.dense_maps`.
+
+Dense maps of one image (DESIGN.md, "Dense network output"), batch dimension dropped:
+``det (H, W)`` and ``qlt (H, W)`` in [0, 1], ``des (D, H/s, W/s)`` at the network stride ``s``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from astrofeat.eval.config import DetectConfig
+from astrofeat.features import Features, as_float_image
+
+
+def feature_budget(width: int, height: int, density: float = 0.001, max_features: int | None = None) -> int:
+    """N = round(density * h * w) (sec. III-D), capped by ``max_features``; at least 1."""
+    n = max(1, int(round(density * width * height)))
+    return min(n, max_features) if max_features else n
+
+
+@dataclass(frozen=True)
+class Level:
+    """One pyramid level: the input image resized to ``width`` x ``height``.
+
+    ``scale`` is the Features convention (1 = full resolution, 2 = an image half the size).
+    """
+
+    width: int
+    height: int
+    sx: float  # input pixels per level pixel, horizontally
+    sy: float
+
+    @property
+    def scale(self) -> float:
+        return math.sqrt(self.sx * self.sy)
+
+    def to_input(self, xy: np.ndarray) -> np.ndarray:
+        """Level pixel coordinates (n, 2) -> input-image coordinates, pixel-centre convention."""
+        xy = np.asarray(xy, np.float64)
+        return np.stack([(xy[:, 0] + 0.5) * self.sx - 0.5, (xy[:, 1] + 0.5) * self.sy - 0.5], axis=1)
+
+
+def _round_to(v: float, multiple: int) -> int:
+    return max(multiple, int(round(v / multiple)) * multiple)
+
+
+def pyramid_levels(width: int, height: int, cfg: DetectConfig, size_multiple: int = 1) -> list[Level]:
+    """Image pyramid with ``cfg.levels_per_octave`` levels per octave (scale factor k = 2^(1/4)).
+
+    Level i has relative size ``max_scale * k^-i``; levels whose longer side exceeds ``max_size`` are
+    skipped, the pyramid stops before the shorter side drops below ``min_size``, and each side is
+    rounded to ``size_multiple`` (the network's input granularity). With ``cfg.pyramid`` off, or when
+    no level fits, the single level at ``max_scale`` is used.
+    """
+    if width <= 0 or height <= 0:
+        raise ValueError(f"pyramid_levels: image size must be positive, got {width}x{height}")
+    if cfg.levels_per_octave < 1:
+        raise ValueError(f"detect.levels_per_octave must be >= 1, got {cfg.levels_per_octave}")
+    k = 2.0 ** (1.0 / cfg.levels_per_octave)
+
+    def level(rel: float) -> Level:
+        w, h = _round_to(width * rel, size_multiple), _round_to(height * rel, size_multiple)
+        return Level(w, h, width / w, height / h)
+
+    if not cfg.pyramid:
+        return [level(cfg.max_scale)]
+    levels: list[Level] = []
+    for i in range(64):
+        rel = cfg.max_scale * k ** (-i)
+        if min(width, height) * rel < cfg.min_size - 1e-9:
+            break
+        if max(width, height) * rel > cfg.max_size + 1e-9:
+            continue
+        lv = level(rel)
+        if not levels or (lv.width, lv.height) != (levels[-1].width, levels[-1].height):
+            levels.append(lv)
+    return levels or [level(cfg.max_scale)]
+
+
+def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W) float32 resized to (height, width); area averaging when shrinking (anti-aliasing)."""
+    import cv2
+
+    h, w = image.shape
+    if (w, h) == (width, height):
+        return np.ascontiguousarray(image, np.float32)
+    interp = cv2.INTER_AREA if width < w and height < h else cv2.INTER_LINEAR
+    return cv2.resize(np.ascontiguousarray(image, np.float32), (width, height), interpolation=interp)
+
+
+def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, border: int = 16,
+                   max_candidates: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Local maxima of the detection map (sec. III-D).
+
+    det, qlt: (H, W) in [0, 1] (repeatability and reliability for R2D2-style networks; qlt all ones
+    where a network has none). The map is smoothed with a 3x3 box filter and every pixel equal to the
+    maximum of its 3x3 neighbourhood is a candidate; candidates whose raw detection output is below
+    ``threshold`` or that lie within ``border`` pixels of the edge are dropped; the rest are ranked by
+    the combined score det * qlt (highest first, ties by raster order).
+
+    Returns ``xy (n, 2) int64`` level pixel coordinates and ``scores (n,) float32``.
+    """
+    det = np.asarray(det, np.float32)
+    qlt = np.asarray(qlt, np.float32)
+    if det.ndim != 2 or qlt.shape != det.shape:
+        raise ValueError(f"nms_candidates: det and qlt must be (H, W) of one size, got {det.shape}, {qlt.shape}")
+    smooth = ndimage.uniform_filter(det, size=3, mode="nearest")
+    peaks = smooth == ndimage.maximum_filter(smooth, size=3, mode="nearest")
+    peaks &= det >= threshold
+    if border > 0:
+        peaks[:border, :] = False
+        peaks[-border:, :] = False
+        peaks[:, :border] = False
+        peaks[:, -border:] = False
+    ys, xs = np.nonzero(peaks)
+    scores = det[ys, xs] * qlt[ys, xs]
+    order = np.argsort(-scores, kind="stable")
+    if max_candidates is not None:
+        order = order[:max_candidates]
+    return np.stack([xs[order], ys[order]], axis=1).astype(np.int64), scores[order].astype(np.float32)
+
+
+def sample_descriptors(des: np.ndarray, xy: np.ndarray, stride: int) -> np.ndarray:
+    """Descriptors at level pixels ``xy (n, 2)`` sampled bilinearly from ``des (D, H/s, W/s)``,
+    L2-normalised rows ``(n, D)`` float32.
+
+    Pixel-centre convention: cell k of a stride-s map covers pixels s*k .. s*k + s - 1, so its centre
+    is at pixel s*k + (s - 1)/2 and pixel x sits at map coordinate (x + 0.5)/s - 0.5, clamped to the map.
+    """
+    des = np.asarray(des, np.float32)
+    if des.ndim != 3:
+        raise ValueError(f"sample_descriptors: des must be (D, h, w), got {des.shape}")
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    d, hs, ws = des.shape
+    if len(xy) == 0:
+        return np.zeros((0, d), np.float32)
+    u = np.clip((xy[:, 0] + 0.5) / stride - 0.5, 0, ws - 1)
+    v = np.clip((xy[:, 1] + 0.5) / stride - 0.5, 0, hs - 1)
+    u0 = np.minimum(np.floor(u).astype(np.int64), max(ws - 2, 0))
+    v0 = np.minimum(np.floor(v).astype(np.int64), max(hs - 2, 0))
+    u1, v1 = np.minimum(u0 + 1, ws - 1), np.minimum(v0 + 1, hs - 1)
+    fu, fv = (u - u0)[:, None], (v - v0)[:, None]
+    out = ((1 - fu) * (1 - fv) * des[:, v0, u0].T + fu * (1 - fv) * des[:, v0, u1].T
+           + (1 - fu) * fv * des[:, v1, u0].T + fu * fv * des[:, v1, u1].T)
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return (out / np.maximum(norm, 1e-12)).astype(np.float32)
+
+
+def _check_maps(maps: dict, level: Level, stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    missing = {"des", "det", "qlt"} - set(maps)
+    if missing:
+        raise ValueError(f"dense_maps returned no {sorted(missing)}")
+    des, det, qlt = (np.asarray(maps[k], np.float32) for k in ("des", "det", "qlt"))
+    des, det, qlt = des.reshape(des.shape[-3:]), det.reshape(det.shape[-2:]), qlt.reshape(qlt.shape[-2:])
+    want = (level.height, level.width)
+    if det.shape != want or qlt.shape != want:
+        raise ValueError(f"dense maps: det {det.shape} / qlt {qlt.shape} do not match the input {want}")
+    if des.shape[1:] != (level.height // stride, level.width // stride):
+        raise ValueError(f"dense maps: des {des.shape} does not match input {want} at stride {stride}")
+    return des, det, qlt
+
+
+def sparse_from_levels(maps_per_level: list[dict], levels: list[Level], stride: int, n: int,
+                       cfg: DetectConfig, image_size: tuple[int, int]) -> Features:
+    """Top-``n`` features over every level's NMS candidates, mapped to input-image coordinates.
+
+    Each feature keeps the scale of its level (``Features.scales``); descriptors are sampled at the
+    feature's level pixel from that level's map.
+    """
+    cand_xy, cand_sc, cand_lv = [], [], []
+    checked = []
+    for li, (maps, lv) in enumerate(zip(maps_per_level, levels)):
+        des, det, qlt = _check_maps(maps, lv, stride)
+        checked.append(des)
+        xy, sc = nms_candidates(det, qlt, cfg.detection_threshold, cfg.border, max_candidates=n)
+        cand_xy.append(xy)
+        cand_sc.append(sc)
+        cand_lv.append(np.full(len(xy), li))
+    xy = np.concatenate(cand_xy) if cand_xy else np.zeros((0, 2), np.int64)
+    sc = np.concatenate(cand_sc) if cand_sc else np.zeros(0, np.float32)
+    lv = np.concatenate(cand_lv) if cand_lv else np.zeros(0, np.int64)
+    keep = np.argsort(-sc, kind="stable")[:n]
+    xy, sc, lv = xy[keep], sc[keep], lv[keep]
+    dim = checked[0].shape[0] if checked else 0
+    kp = np.zeros((len(xy), 2))
+    desc = np.zeros((len(xy), dim), np.float32)
+    scales = np.zeros(len(xy), np.float32)
+    for li, level in enumerate(levels):
+        sel = lv == li
+        if sel.any():
+            kp[sel] = level.to_input(xy[sel])
+            desc[sel] = sample_descriptors(checked[li], xy[sel], stride)
+            scales[sel] = level.scale
+    return Features(kp, scales, sc, desc, image_size, {"metric": "l2", "levels": len(levels)})
+
+
+def _model_fingerprint(model) -> str:
+    """SHA-256 over the model's parameters and buffers, so cached features name the weights they came from."""
+    h = hashlib.sha256()
+    state = model.state_dict() if hasattr(model, "state_dict") else {}
+    for k in sorted(state):
+        t = state[k].detach().cpu().contiguous()
+        if str(t.dtype) == "torch.bfloat16":  # numpy has no bfloat16
+            t = t.float()
+        h.update(k.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()
+
+
+class DenseExtractor:
+    """:class:`~astrofeat.features.Extractor` for any network with the dense-output contract.
+
+    ``model``: a torch ``nn.Module`` with ``forward(x (B, 1, H, W)) -> {des (B, D, H/s, W/s),
+    det (B, 1, H, W), qlt (B, 1, H, W)}`` and attributes ``stride`` (s) and ``size_multiple``. Other
+    back ends (ONNX Runtime) subclass this, pass ``model=None`` with ``stride``/``size_multiple``/
+    ``fingerprint``, and override :meth:`dense_maps`.
+    """
+
+    def __init__(self, model=None, config: DetectConfig | None = None, name: str | None = None,
+                 stride: int | None = None, size_multiple: int | None = None, fingerprint: str | None = None):
+        self.model = model
+        self.cfg = config or DetectConfig()
+        self.stride = int(stride or getattr(model, "stride", 1))
+        self.size_multiple = int(size_multiple or getattr(model, "size_multiple", self.stride))
+        if self.stride < 1 or self.size_multiple < 1 or self.size_multiple % self.stride:
+            raise ValueError(f"DenseExtractor: size_multiple {self.size_multiple} must be a positive multiple "
+                             f"of stride {self.stride}")
+        self.name = name or getattr(model, "name", None) or type(model).__name__
+        self._fingerprint = fingerprint
+        if model is not None:
+            model.eval()
+
+    @property
+    def multiscale(self) -> bool:
+        return self.cfg.pyramid
+
+    def config(self) -> dict:
+        if self._fingerprint is None:
+            self._fingerprint = _model_fingerprint(self.model) if self.model is not None else ""
+        return {"type": "dense", "name": self.name, "model": type(self.model).__name__,
+                "weights_sha256": self._fingerprint, "stride": self.stride, "size_multiple": self.size_multiple,
+                "multiscale": self.multiscale, "descriptor_metric": "l2", "detect": asdict(self.cfg)}
+
+    def dense_maps(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        """Network maps of one (H, W) float32 image whose sides are multiples of ``size_multiple``:
+        ``des (D, H/s, W/s)``, ``det (H, W)``, ``qlt (H, W)`` as numpy arrays."""
+        import torch
+
+        try:
+            device = next(self.model.parameters()).device
+        except StopIteration:
+            device = torch.device("cpu")
+        with torch.inference_mode():
+            out = self.model(torch.from_numpy(np.ascontiguousarray(image, np.float32))[None, None].to(device))
+        return {k: out[k][0].float().cpu().numpy() for k in ("des", "det", "qlt")}
+
+    def levels(self, width: int, height: int) -> list[Level]:
+        return pyramid_levels(width, height, self.cfg, self.size_multiple)
+
+    def extract(self, image: np.ndarray) -> Features:
+        """Features of an (H, W) grayscale image: top N = round(0.001 h w) over all pyramid levels."""
+        img = as_float_image(image)
+        h, w = img.shape
+        n = feature_budget(w, h, self.cfg.density, self.cfg.max_features)
+        levels = self.levels(w, h)
+        maps = [self.dense_maps(resize_image(img, lv.width, lv.height)) for lv in levels]
+        return sparse_from_levels(maps, levels, self.stride, n, self.cfg, (w, h))
+
+    def detection_map(self, image: np.ndarray) -> np.ndarray:
+        """det * qlt at full resolution (single scale), for figures (Fig. 9)."""
+        img = as_float_image(image)
+        h, w = img.shape
+        lv = pyramid_levels(w, h, DetectConfig(**{**asdict(self.cfg), "pyramid": False, "max_scale": 1.0}),
+                            self.size_multiple)[0]
+        m = self.dense_maps(resize_image(img, lv.width, lv.height))
+        score = np.asarray(m["det"], np.float32).reshape(lv.height, lv.width) * \
+            np.asarray(m["qlt"], np.float32).reshape(lv.height, lv.width)
+        return resize_image(score, w, h)
+
+    def __repr__(self) -> str:
+        return f"DenseExtractor({self.name!r}, {json.dumps(asdict(self.cfg))})"

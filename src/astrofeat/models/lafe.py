@@ -1,0 +1,81 @@
+"""LAFE, the light-weight asteroid feature extractor (sec. III-B-1, Fig. 3).
+
+Grayscale input; a MobileNetV2 / MobileNetV3-Large / EfficientNet-B0 backbone truncated at stride 8
+with its last layer widened (32 -> 64 for MobileNetV2, 40 -> 72 for the others); two heads on the
+stride-8 map:
+
+- detection: one 1x1 conv to 64 = 8 x 8 channels, eq. (1), pixel-shuffle to full resolution
+  (no hidden layer and no "no-detection" channel, unlike SuperPoint / HF-Net);
+- descriptor: one GIRB (128 channels, expansion 6, squeeze-excitation if ``desc_se``) and a 1x1 conv
+  to D = 128 channels, L2-normalised at stride 8. The dense descriptor map is never upsampled
+  inside the network: callers sample it at keypoints (bilinear, then L2-normalise).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from astrofeat.models.backbones import BACKBONES, build_truncated
+from astrofeat.models.base import DenseFeatureNet
+from astrofeat.models.blocks import ACTIVATIONS, GIRB, GIRBConfig, make_divisible, softplus_score
+
+
+@dataclass
+class LafeConfig:
+    """LAFE: ``backbone`` in {mn2, mn3, en0} and ``desc_se`` are the two searched choices (Table 6);
+    the descriptor-head GIRB has ``desc_channels`` outputs, expansion ``desc_expansion``, kernel
+    ``desc_kernel`` and activation ``desc_activation`` (Fig. 4: hard-swish or ReLU6)."""
+
+    backbone: str = "mn3"
+    desc_se: bool = False
+    descriptor_dim: int = 128
+    desc_channels: int = 128
+    desc_expansion: int = 6
+    desc_kernel: int = 3
+    desc_activation: str = "hardswish"
+
+
+def descriptor_girb(backbone: str, c_in: int, cfg: LafeConfig) -> GIRBConfig:
+    """The descriptor head's GIRB; its squeeze-excitation (if any) follows the backbone family's rule
+    (EfficientNet: max(1, C_in // 4), SiLU, sigmoid; otherwise MobileNetV3's make_divisible(exp / 4, 8),
+    ReLU, hard-sigmoid)."""
+    exp = c_in * cfg.desc_expansion
+    if not cfg.desc_se:
+        se = (0, "relu", "hardsigmoid")
+    elif backbone == "en0":
+        se = (max(1, c_in // 4), "silu", "sigmoid")
+    else:
+        se = (make_divisible(exp / 4, 8), "relu", "hardsigmoid")
+    return GIRBConfig(c_in, exp, cfg.desc_channels, cfg.desc_kernel, 1, cfg.desc_activation, *se)
+
+
+class LAFE(DenseFeatureNet):
+    """(B, 1, H, W) -> des (B, D, H/8, W/8), det (B, 1, H, W), qlt = ones (B, 1, H, W)."""
+
+    stride = 8
+    cell = 8
+
+    def __init__(self, cfg: LafeConfig | None = None) -> None:
+        super().__init__()
+        cfg = cfg or LafeConfig()
+        if cfg.backbone not in BACKBONES:
+            raise ValueError(f"LAFE backbone {cfg.backbone!r} not in {BACKBONES}")
+        if cfg.desc_activation not in ACTIVATIONS:
+            raise ValueError(f"LAFE desc_activation {cfg.desc_activation!r} not in {ACTIVATIONS}")
+        self.config = cfg
+        self.descriptor_dim = cfg.descriptor_dim
+        self.native_multiple = self.stride
+        self.backbone = build_truncated(cfg.backbone, in_channels=1, stride=self.stride)
+        c = self.backbone.out_channels
+        self.detector = nn.Conv2d(c, self.cell * self.cell, 1)
+        self.descriptor = nn.Sequential(GIRB(descriptor_girb(cfg.backbone, c, cfg)),
+                                        nn.Conv2d(cfg.desc_channels, cfg.descriptor_dim, 1))
+
+    def forward(self, x: torch.Tensor, raw: bool = False) -> dict[str, torch.Tensor]:
+        self.check_input(x)
+        f = self.backbone(x)
+        det_logits = F.pixel_shuffle(self.detector(f), self.cell)  # (B, 64, h, w) -> (B, 1, 8h, 8w)
+        return self.output(self.descriptor(f), det_logits, softplus_score(det_logits), None, None, raw)

@@ -1,0 +1,51 @@
+"""``astrofeat train CONFIG [overrides...] [--resume] [--out DIR] [--device cpu|cuda]``."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+
+def train_cmd(
+    config: Optional[Path] = typer.Argument(None, help="training config YAML (configs/*.yaml); with --resume "
+                                            "and --out it defaults to OUT/config.yaml"),
+    overrides: Optional[List[str]] = typer.Argument(None, help="dot-list overrides, e.g. train.steps=100 data.crop=192"),
+    out: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<config name>)"),
+    resume: bool = typer.Option(False, "--resume", help="continue the run in --out from its last checkpoint"),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (overrides runtime.device)"),
+    stop_after: Optional[int] = typer.Option(None, "--stop-after", help="save and stop after this step "
+                                             "(the step budget stays train.steps; resume later)"),
+) -> None:
+    """Train a network (HAFE with the R2D2 or DISK loss, or LAFE by distillation) on pair datasets.
+
+    Under torchrun (WORLD_SIZE > 1) each process trains on its own GPU with DistributedDataParallel.
+    """
+    from astrofeat.train.config import load_train_config
+    from astrofeat.train.loop import train
+
+    if config is None:
+        if not (resume and out is not None):
+            raise typer.BadParameter("give a CONFIG file (or --resume with --out of an existing run)")
+        config = out / "config.yaml"
+    overrides = list(overrides or [])
+    if device is not None:
+        overrides.append(f"runtime.device={device}")
+    cfg = load_train_config(config, overrides)
+    if out is None:
+        out = Path("runs") / config.stem
+    if not resume and (out / "last").exists():
+        raise typer.BadParameter(f"{out} already holds a run; pass --resume to continue it or choose another --out",
+                                 param_hint="--out")
+    summary = train(cfg, out, resume=resume, until=stop_after)
+    best = summary["best"]
+    msg = f"{out}: step {summary['step']}/{cfg.train.steps}, {summary['wall_time_s']:.0f} s"
+    if best:
+        msg += f", best {best['metric']} {best['value']:.4f} at step {best['step']}"
+    if summary["skipped"]:
+        msg += f", {summary['skipped']} non-finite steps skipped"
+    typer.echo(msg)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train_cmd)

@@ -1,0 +1,547 @@
+"""The training loop (sec. V-A): Adam, a step budget, validation, atomic resumable checkpoints.
+
+Run directory (``--out``)::
+
+    config.yaml                  the fully resolved config of the run
+    last/ model.safetensors, model.json        latest weights (astrofeat.load(".../last"))
+          trainer_state.safetensors (+ .json)  everything --resume needs, one atomic file
+    best/ model.safetensors, model.json        weights with the best validation metric so far
+    train.csv, val.csv, events.csv             logs (events: skipped non-finite steps, resumes)
+    tb/                                        TensorBoard scalars
+
+Exact resume. A step's randomness is a pure function of ``(seed, rank, step)``: the batch comes from
+the sample stream of :mod:`astrofeat.data.torch_datasets`, and the loss's sampling generator and
+torch's global generator are reseeded from the step number before each step. The trainer state
+holds the network's and loss's tensors and Adam's moments. A run stopped after step t and resumed
+therefore computes the same steps t+1, t+2, ... as an uninterrupted run, bit for bit on one device.
+
+Multi-GPU: launched under ``torchrun`` (``WORLD_SIZE > 1``) each process trains on ``cuda:LOCAL_RANK``
+with DistributedDataParallel; ranks read disjoint samples (:class:`StreamSampler`); rank 0 validates,
+logs and saves. On a CPU one process is used.
+"""
+from __future__ import annotations
+
+import contextlib
+import csv
+import hashlib
+import inspect
+import json
+import math
+import os
+import platform
+import signal
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+from torch.utils.data import DataLoader
+
+from astrofeat.config import load_config, save_config, to_dict
+from astrofeat.data.torch_datasets import (PairTrainingSet, PairValidationSet, SingleImageSet, StreamSampler,
+                                           collate, worker_init_fn)
+from astrofeat.io import atomic_write_text
+from astrofeat.train.config import TrainConfig, loss_schema
+from astrofeat.train.state import STATE_FILE, load_trainer_state, save_trainer_state
+from astrofeat.train.validation import distill_loss, pair_m_score
+
+#: config keys that may differ between a run and its resumption (they do not change the numbers)
+RESUMABLE_CHANGES = ("train.steps", "train.val_every", "train.checkpoint_every", "train.log_every",
+                     "train.max_nonfinite", "runtime.", "data.workers", "name")
+
+
+def cpu_has_bf16_matmul() -> bool:
+    """True when the CPU has bf16 matrix units (AMX-BF16 or AVX512-BF16) that oneDNN can use."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def use_bf16(setting: str, device: torch.device) -> bool:
+    """Resolve ``runtime.bf16`` ('auto', 'on', 'off') for ``device``."""
+    if setting == "off":
+        return False
+    if setting == "on":
+        return True
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return cpu_has_bf16_matmul()
+
+
+def hardware_description(device: torch.device) -> str:
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)} (CUDA)"
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name}, {torch.get_num_threads()} threads"
+
+
+def step_seed(seed: int, rank: int, step: int) -> int:
+    """Seed of one step's loss sampling (64-bit, from a hash so neighbouring steps are unrelated)."""
+    h = hashlib.blake2b(f"{seed}/{rank}/{step}".encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little") & ((1 << 63) - 1)
+
+
+def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested config dicts."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        key = f"{prefix}{k}"
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_differences(va, vb, key + ".")
+        elif va != vb:
+            out.append(key)
+    return out
+
+
+def build_loss(cfg: TrainConfig) -> torch.nn.Module:
+    """The loss named by ``cfg.loss`` with its strict typed config."""
+    cls, schema = loss_schema(cfg.loss.name)
+    return cls(load_config(schema, base=dict(cfg.loss.config or {})))
+
+
+class _CsvLog:
+    """Append-only CSV whose columns are fixed by the first row written (resumes keep the header)."""
+
+    def __init__(self, path: Path, truncate_after_step: int | None = None):
+        self.path, self.fields = path, None
+        if path.is_file():
+            with open(path, newline="") as f:
+                rows = list(csv.DictReader(f))
+                self.fields = list(rows[0].keys()) if rows else None
+            if truncate_after_step is not None and rows:
+                # a killed run may have logged steps after its last checkpoint: drop them
+                kept = [r for r in rows if int(float(r.get("step", 0) or 0)) <= truncate_after_step]
+                self._write_all(kept)
+
+    def _write_all(self, rows: list[dict]) -> None:
+        with open(self.path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+
+    def write(self, row: dict) -> None:
+        new = self.fields is None
+        if new:
+            self.fields = list(row.keys())
+        with open(self.path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def _summary_writer(path: Path):
+    """TensorBoard writer (torch.utils.tensorboard, else tensorboardX); None when neither is installed."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            return None
+    return SummaryWriter(str(path))
+
+
+class Trainer:
+    """One training run of ``cfg`` writing to ``out``.
+
+    ``resume=True`` continues from ``out/last/trainer_state.safetensors`` (the config must match the
+    saved one except for :data:`RESUMABLE_CHANGES`). ``on_step(step, terms)`` and
+    ``on_validation(step, metrics)`` are optional callbacks (e.g. for Ray Tune reporting).
+    """
+
+    def __init__(self, cfg: TrainConfig, out: str | Path, resume: bool = False,
+                 on_step: Callable[[int, dict], None] | None = None,
+                 on_validation: Callable[[int, dict], None] | None = None):
+        self.cfg = cfg.check()
+        self.out = Path(out)
+        self.on_step, self.on_validation = on_step, on_validation
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        rt = cfg.runtime
+        if rt.threads > 0:
+            torch.set_num_threads(rt.threads)
+        if self.world > 1:
+            self._init_distributed()
+        else:
+            self.device = torch.device(rt.device)
+            if self.device.type == "cuda" and not torch.cuda.is_available():
+                raise ValueError("runtime.device: cuda requested but torch sees no CUDA device")
+        self.bf16 = use_bf16(rt.bf16, self.device)
+        self.is_main = self.rank == 0
+        self.step = 0
+        self.skipped = 0
+        self.best: dict = {}
+        self.wall_time = 0.0
+        self.datasets_used: list[str] = []
+
+        from astrofeat.models.registry import build, load
+
+        torch.manual_seed(cfg.train.seed)
+        self.model = build(cfg.model.name, cfg.model.config).to(self.device)
+        if rt.channels_last:
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.loss = build_loss(cfg).to(self.device)
+        self.teacher = None
+        if cfg.loss.name == "distill":
+            self.teacher = load(cfg.distill.teacher, device=self.device).eval()
+            for p in self.teacher.parameters():
+                p.requires_grad_(False)
+            if rt.channels_last:
+                self.teacher = self.teacher.to(memory_format=torch.channels_last)
+        params = list(self.model.parameters()) + list(self.loss.parameters())
+        self.optimizer = torch.optim.Adam(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+        self.net = self.model
+        if self.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
+        self.generator = torch.Generator()
+        self._loss_takes_generator = "generator" in inspect.signature(self.loss.forward).parameters
+
+        self._build_data()
+        if resume:
+            self._load_state()
+        if self.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            save_config(cfg, self.out / "config.yaml")
+
+    # ------------------------------------------------------------------ setup
+
+    def _init_distributed(self) -> None:
+        import torch.distributed as dist
+
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if torch.cuda.is_available():
+            torch.cuda.set_device(local)
+            self.device = torch.device("cuda", local)
+            backend = "nccl"
+        else:
+            self.device = torch.device("cpu")
+            backend = "gloo"
+        if not dist.is_initialized():
+            dist.init_process_group(backend)
+
+    def _data_roots(self) -> list[str]:
+        d = self.cfg.data
+        if d.datasets:
+            return list(d.datasets)
+        from astrofeat.world.job import RenderConfig, render_dataset
+
+        # a synthetic world instead of files: render it once (the job resumes if killed)
+        root = self.out / "data"
+        if self.is_main and not (root / "dataset.json").is_file():
+            render_dataset(root, load_config(RenderConfig, d.render))
+        self._barrier()
+        return [str(root)]
+
+    def _build_data(self) -> None:
+        d, t = self.cfg.data, self.cfg.train
+        roots = self._data_roots()
+        val_roots = list(d.val_datasets) or roots
+        self.datasets_used = roots
+        val_crop = d.val_crop or d.crop
+        if self.teacher is None:
+            self.train_set = PairTrainingSet(roots, "train", d.augment, d.crop, t.seed, d.homography_pairs)
+        else:
+            self.train_set = SingleImageSet(roots, "train", d.augment, d.crop, t.seed, train=True)
+        self.val_pairs = self.val_images = None
+        if self.is_main:
+            try:
+                self.val_pairs = PairValidationSet(val_roots, "val", d.augment, val_crop, d.val_max)
+            except ValueError:
+                if self.teacher is None:
+                    raise
+            if self.teacher is not None:
+                self.val_images = SingleImageSet(val_roots, "val", d.augment, val_crop, t.seed, train=False,
+                                                 max_images=d.val_max)
+
+    def _loader(self) -> DataLoader:
+        d, t = self.cfg.data, self.cfg.train
+        sampler = StreamSampler(t.batch, t.steps, self.step, self.rank, self.world)
+        return DataLoader(self.train_set, batch_sampler=sampler, num_workers=d.workers, collate_fn=collate,
+                          worker_init_fn=worker_init_fn, persistent_workers=False,
+                          pin_memory=self.device.type == "cuda",
+                          generator=torch.Generator().manual_seed(t.seed))  # leaves the global RNG alone
+
+    def _autocast(self):
+        if not self.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
+    def _prepare(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.to(self.device, non_blocking=True)
+        return x.contiguous(memory_format=torch.channels_last) if self.cfg.runtime.channels_last else x
+
+    # ------------------------------------------------------------------ state
+
+    def _state_doc(self) -> dict:
+        return {"step": self.step, "skipped": self.skipped, "best": self.best, "wall_time_s": self.wall_time,
+                "world_size": self.world, "config": to_dict(self.cfg)}
+
+    def save(self) -> None:
+        """Write ``last/`` (weights, meta, trainer state) atomically; rank 0 only."""
+        if not self.is_main:
+            return
+        from astrofeat.models.registry import save_checkpoint
+
+        last = self.out / "last"
+        save_checkpoint(self.model, last, self._meta())
+        tensors = {"model": self.model.state_dict(), "loss": self.loss.state_dict(),
+                   "optimizer": self.optimizer.state_dict()}
+        save_trainer_state(last, self._state_doc(), tensors)  # written last: resume reads only this
+
+    def _meta(self, metrics: dict | None = None) -> dict:
+        cfg = self.cfg
+        return {"training": {"config": to_dict(cfg), "wall_time_s": round(self.wall_time, 1),
+                             "hardware": hardware_description(self.device), "bf16": self.bf16,
+                             "world_size": self.world, "skipped_steps": self.skipped,
+                             "batch": cfg.train.batch, "crop": cfg.data.crop, "seed": cfg.train.seed},
+                "data": {"datasets": self.datasets_used, "val_datasets": list(cfg.data.val_datasets)
+                         or self.datasets_used, "teacher": cfg.distill.teacher or None},
+                "steps": self.step, "metrics": metrics if metrics is not None else self.best.get("metrics", {})}
+
+    def _load_state(self) -> None:
+        doc, tensors = load_trainer_state(self.out / "last")
+        path = self.out / "last" / STATE_FILE
+        diffs = [k for k in config_differences(doc["config"], to_dict(self.cfg))
+                 if not any(k == p or (p.endswith(".") and k.startswith(p)) for p in RESUMABLE_CHANGES)]
+        if diffs:
+            raise ValueError(f"{path}: the run was made with a different config ({', '.join(diffs)}); "
+                             f"resume with the same config (or start a new --out)")
+        if doc["world_size"] != self.world:
+            raise ValueError(f"{path}: saved with world size {doc['world_size']}, resuming with {self.world}")
+        self.model.load_state_dict(tensors["model"])
+        self.loss.load_state_dict(tensors["loss"])
+        self.optimizer.load_state_dict(tensors["optimizer"])  # moves moments to the parameters' device
+        self.step, self.skipped = int(doc["step"]), int(doc["skipped"])
+        self.best, self.wall_time = doc.get("best") or {}, float(doc.get("wall_time_s", 0.0))
+        if self.step > self.cfg.train.steps:
+            raise ValueError(f"{path}: already at step {self.step}, beyond train.steps={self.cfg.train.steps}")
+
+    # ------------------------------------------------------------------ steps
+
+    def _forward_loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        t = self.step
+        if self.teacher is None:
+            x = self._prepare(torch.cat([batch["image1"], batch["image2"]]))
+            aflow = batch["aflow"].to(self.device, non_blocking=True)
+            with self._autocast():
+                out = self.net(x)
+            b = aflow.shape[0]
+            out1 = {k: v[:b] for k, v in out.items()}
+            out2 = {k: v[b:] for k, v in out.items()}
+            kwargs = {"generator": self.generator} if self._loss_takes_generator else {}
+            return self.loss(out1, out2, aflow, t, **kwargs)
+        with torch.no_grad(), self._autocast():
+            t_out = self.teacher(self._prepare(batch["teacher"]))
+        with self._autocast():
+            s_out = self.net(self._prepare(batch["student"]))
+        return self.loss(s_out, t_out, t)
+
+    def _all_finite(self, flag: bool) -> bool:
+        if self.world == 1:
+            return flag
+        import torch.distributed as dist
+
+        f = torch.tensor(1.0 if flag else 0.0, device=self.device)
+        dist.all_reduce(f, op=dist.ReduceOp.MIN)
+        return bool(f.item() > 0)
+
+    def _sync_loss_grads(self) -> None:
+        """Average the gradients of the loss's own parameters (eq. 13's w1, w2) over ranks; DDP only
+        averages the network's."""
+        if self.world == 1:
+            return
+        import torch.distributed as dist
+
+        for p in self.loss.parameters():
+            if p.grad is not None:
+                dist.all_reduce(p.grad)
+                p.grad /= self.world
+
+    def train_step(self, batch: dict) -> dict:
+        """One optimiser step on ``batch``; a non-finite loss or gradient skips the update."""
+        seed = step_seed(self.cfg.train.seed, self.rank, self.step)
+        self.generator.manual_seed(seed)
+        torch.manual_seed(seed)
+        self.optimizer.zero_grad(set_to_none=True)
+        total, terms = self._forward_loss(batch)
+        finite = bool(torch.isfinite(total.detach()))
+        grad_norm = math.nan
+        if finite or self.world > 1:
+            total.backward()  # under DDP every rank must join the gradient all-reduce
+            params = [p for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, float("inf"))) if params else 0.0
+            finite = finite and math.isfinite(grad_norm)
+        finite = self._all_finite(finite)
+        if finite:
+            self._sync_loss_grads()
+            self.optimizer.step()
+        else:
+            self.optimizer.zero_grad(set_to_none=True)
+            self.skipped += 1
+        terms = {"loss": float(total.detach()), **{k: float(v) for k, v in terms.items()},
+                 "grad_norm": grad_norm, "skipped": 0 if finite else 1}
+        return terms
+
+    # ------------------------------------------------------------------ validation
+
+    def validate(self) -> dict:
+        """Validation metrics at the current step (rank 0)."""
+        metrics: dict = {}
+        vb = max(1, min(self.cfg.train.batch, 8))
+        if self.val_pairs is not None:
+            metrics.update(pair_m_score(self.model, self.val_pairs, self.device, vb, self._autocast, self._prepare))
+        if self.val_images is not None:
+            metrics.update(distill_loss(self.model, self.teacher, self.loss, self.val_images, self.device, self.step,
+                                        vb, self._autocast, self._prepare))
+        return metrics
+
+    @property
+    def selection_metric(self) -> str:
+        """The metric that picks ``best/``: M-Score for HAFE, the negated loss for LAFE (sec. V-A)."""
+        return "neg_val_loss" if self.teacher is not None else "m_score"
+
+    def _after_validation(self, metrics: dict, logs: dict) -> None:
+        from astrofeat.models.registry import save_checkpoint
+
+        key = self.selection_metric
+        value = metrics.get(key, -math.inf)
+        logs["val"].write({"step": self.step, **metrics})
+        if logs["tb"] is not None:
+            for k, v in metrics.items():
+                logs["tb"].add_scalar(f"val/{k}", v, self.step)
+        if not self.best or value > self.best.get("value", -math.inf):
+            self.best = {"metric": key, "value": value, "step": self.step, "metrics": metrics}
+            save_checkpoint(self.model, self.out / "best", self._meta(metrics))
+        if self.on_validation is not None:
+            self.on_validation(self.step, metrics)
+
+    # ------------------------------------------------------------------ the loop
+
+    def fit(self, until: int | None = None) -> dict:
+        """Train to ``train.steps`` (or stop after step ``until``), validating and checkpointing on the
+        way; SIGINT/SIGTERM finish the current step, save and stop. Returns a summary dict."""
+        t_cfg = self.cfg.train
+        stop = min(t_cfg.steps, until) if until is not None else t_cfg.steps
+        start = self.step
+        logs = self._open_logs(resumed=start > 0)
+        interrupted = {"flag": False}
+        handlers = self._install_signals(interrupted)
+        bar = None
+        if self.is_main and self.cfg.runtime.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=t_cfg.steps, initial=self.step, desc=self.cfg.name, dynamic_ncols=True)
+        consecutive = 0
+        t_last = time.perf_counter()
+        self.model.train()
+        try:
+            loader = iter(self._loader()) if self.step < stop else iter(())
+            while self.step < stop and not interrupted["flag"]:
+                t0 = time.perf_counter()
+                batch = next(loader)
+                t1 = time.perf_counter()
+                terms = self.train_step(batch)
+                self.step += 1
+                now = time.perf_counter()
+                self.wall_time += now - t_last
+                t_last = now
+                terms.update(data_s=t1 - t0, step_s=now - t1)
+                consecutive = consecutive + 1 if terms["skipped"] else 0
+                if terms["skipped"] and self.is_main:
+                    logs["events"].write({"step": self.step, "event": "skipped non-finite loss or gradient",
+                                          "loss": terms["loss"], "grad_norm": terms["grad_norm"]})
+                if consecutive >= t_cfg.max_nonfinite:
+                    self.save()
+                    raise RuntimeError(f"{consecutive} consecutive non-finite steps up to step {self.step}; "
+                                       f"stopped (see {self.out / 'events.csv'})")
+                if self.on_step is not None:
+                    self.on_step(self.step, terms)
+                if self.is_main:
+                    self._log_step(terms, logs, bar)
+                    if self.step % t_cfg.val_every == 0 or self.step == t_cfg.steps:
+                        self._after_validation(self.validate(), logs)
+                    if self.step % t_cfg.checkpoint_every == 0 or self.step == stop or interrupted["flag"]:
+                        self.save()
+                self._barrier()
+        finally:
+            self._restore_signals(handlers)
+            if bar is not None:
+                bar.close()
+            if logs["tb"] is not None:
+                logs["tb"].close()
+        return {"step": self.step, "skipped": self.skipped, "best": self.best, "wall_time_s": self.wall_time,
+                "out": str(self.out), "interrupted": interrupted["flag"]}
+
+    def _open_logs(self, resumed: bool) -> dict:
+        if not self.is_main:
+            return {"tb": None}
+        self.out.mkdir(parents=True, exist_ok=True)
+        cut = self.step if resumed else None
+        if not resumed:
+            for name in ("train.csv", "val.csv", "events.csv"):
+                (self.out / name).unlink(missing_ok=True)
+        logs = {name: _CsvLog(self.out / f"{name}.csv", cut) for name in ("train", "val", "events")}
+        if resumed:
+            logs["events"].write({"step": self.step, "event": "resumed", "loss": "", "grad_norm": ""})
+        logs["tb"] = _summary_writer(self.out / "tb")
+        return logs
+
+    def _log_step(self, terms: dict, logs: dict, bar) -> None:
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{terms['loss']:.4f}", s=f"{terms['step_s']:.2f}")
+        if self.step % self.cfg.train.log_every == 0 or self.step == 1:
+            logs["train"].write({"step": self.step, "wall_time_s": round(self.wall_time, 2), **terms})
+            if logs["tb"] is not None:
+                for k, v in terms.items():
+                    logs["tb"].add_scalar(f"train/{k}", v, self.step)
+
+    def _barrier(self) -> None:
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
+
+    @staticmethod
+    def _install_signals(flag: dict):
+        def handler(signum, frame):
+            flag["flag"] = True
+
+        old = {}
+        try:
+            for s in (signal.SIGINT, signal.SIGTERM):
+                old[s] = signal.signal(s, handler)
+        except ValueError:  # not the main thread (e.g. inside a Ray worker thread)
+            pass
+        return old
+
+    @staticmethod
+    def _restore_signals(old: dict) -> None:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def train(cfg: TrainConfig, out: str | Path, resume: bool = False, until: int | None = None, **callbacks) -> dict:
+    """Build a :class:`Trainer` and run it; the summary is also written to ``out/summary.json``."""
+    trainer = Trainer(cfg, out, resume=resume, **callbacks)
+    summary = trainer.fit(until=until)
+    if trainer.is_main:
+        atomic_write_text(Path(out) / "summary.json", json.dumps(summary, indent=2, default=str) + "\n")
+    return summary
+
+
+__all__ = ["Trainer", "train", "cpu_has_bf16_matmul", "use_bf16", "step_seed", "build_loss"]

@@ -1,0 +1,55 @@
+"""``astrofeat render``: synthetic georeferenced image pairs into a format-v1 dataset."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def _pair_of_floats(text: str, name: str) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in text.split(","))
+    except ValueError:
+        raise typer.BadParameter(f"{name}: expected two numbers 'lo,hi', got {text!r}") from None
+    return a, b
+
+
+def render_cmd(
+    out: Path = typer.Argument(..., help="dataset folder to write (a re-run resumes it)"),
+    pairs: int = typer.Option(200, help="number of image pairs"),
+    size: int = typer.Option(512, help="image width = height, pixels"),
+    seed: int = typer.Option(1, help="master seed: the same seed gives the same bytes"),
+    body: str = typer.Option("procedural", help="procedural[:rubble|:contact-binary], bennu, itokawa, "
+                                                "kw4alpha, psyche, or an OBJ/PLY path"),
+    body_seeds: str = typer.Option("", help="body seeds cycled over pairs, e.g. 0-9 (default: --seed)"),
+    detail_faces: int = typer.Option(300_000, help="faces the body is refined to"),
+    camera: str = typer.Option("tagcams-navcam", help="tagcams-navcam, near-msi, hayabusa-amica, generic[:fov]"),
+    light: str = typer.Option("eq17", help="eq17 | same | easy | mix:same=0.3,easy=0.3,eq17=0.4"),
+    view_change: str = typer.Option("10,30", help="viewpoint change range lo,hi in degrees"),
+    distance_change: float = typer.Option(0.5, help="relative distance change limit of image 2"),
+    close_up: float = typer.Option(0.0, help="probability of a surface close-up instead of the whole body"),
+    upright: bool = typer.Option(False, help="roll cameras so the body z-axis points up"),
+    flow: str = typer.Option("exact", help="exact (reprojection + visibility) or kdtree (sec. IV-B)"),
+    backplanes: str = typer.Option("basic", help="basic (xyz, depth, shadow) or all (+normal, face, angles)"),
+    split_val: float = typer.Option(0.1, help="fraction of pairs in the val split"),
+    workers: int = typer.Option(1, help="local worker processes"),
+    address: str = typer.Option("", help="Ray cluster address (auto, ray://..., or local)"),
+    progress: bool = typer.Option(True, help="show a progress bar"),
+) -> None:
+    """Render georeferenced image pairs of a small body with exact correspondences (sec. IV-B, IV-C)."""
+    from astrofeat.world.job import RenderConfig, parse_seeds, render_dataset
+
+    cfg = RenderConfig(
+        pairs=pairs, size=size, seed=seed, body=body, body_seeds=parse_seeds(body_seeds) if body_seeds else [],
+        detail_faces=detail_faces, camera=camera, light=light,
+        view_change_deg=_pair_of_floats(view_change, "--view-change"), distance_change=distance_change,
+        close_up=close_up, upright=upright, flow=flow, backplanes=backplanes, split_val=split_val,
+        workers=workers, address=address or None, progress=progress,
+    )
+    root = render_dataset(out, cfg)
+    typer.echo(f"{root}: {cfg.pairs} pairs")
+    typer.echo(f"contact sheet: {root / 'contact_sheet.png'}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("render")(render_cmd)

@@ -1,0 +1,287 @@
+"""Ray-cast renderer with exact geometry backplanes (sec. IV-C).
+
+One primary ray per pixel centre is cast with Embree (through ``trimesh``, float32) to find the
+face it hits; the hit is then recomputed in float64 on that face (Möller–Trumbore), so the stored
+surface point lies on the pixel-centre ray and reprojects to the pixel centre to ~1e-9 px. A shadow
+ray from each lit point towards the Sun gives exact self-shadowing (the paper used shadow maps).
+Shading uses vertex normals interpolated with the hit's barycentric coordinates and a reflectance
+function, by default Hapke 2012 (:mod:`astrofeat.world.hapke`) with the per-vertex albedo offset
+interpolated the same way.
+
+Per frame (:class:`Frame`): radiance, xyz, depth, normal, face id, shadow mask and the incidence,
+emission and phase angles of every pixel; the sensor (:mod:`astrofeat.world.sensor`) turns the
+radiance into an 8-bit image.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+import trimesh
+
+from astrofeat.geometry import Camera, Pose
+
+
+class Reflectance(Protocol):
+    """Bidirectional reflectance ``r(mu0, mu, g, psi, w_offset)`` per pixel, all ``(N,)`` arrays
+    (angles in radians); radiance is ``r`` times the solar irradiance (1 here)."""
+
+    def __call__(self, mu0: np.ndarray, mu: np.ndarray, phase: np.ndarray, psi: np.ndarray,
+                 w_offset: np.ndarray | None) -> np.ndarray: ...
+
+
+def lambert(albedo: float = 0.3) -> Reflectance:
+    """Lambertian reflectance ``r = A (1 + w_offset) mu0 / pi`` (tests and quick looks)."""
+
+    def r(mu0, mu, phase, psi, w_offset):
+        a = albedo if w_offset is None else albedo * (1.0 + w_offset)
+        return a * mu0 / np.pi
+
+    return r
+
+
+def hapke(params=None) -> Reflectance:
+    """Hapke 2012 reflectance (:func:`astrofeat.world.hapke.reflectance`) with ``params``
+    (:class:`~astrofeat.world.hapke.HapkeParams`, Table 3 defaults when None)."""
+    from astrofeat.world.hapke import HapkeParams, reflectance
+
+    params = HapkeParams() if params is None else params
+
+    def r(mu0, mu, phase, psi, w_offset):
+        return reflectance(params, mu0, mu, phase, psi_rad=psi, w_offset=w_offset)
+
+    return r
+
+
+@dataclass
+class Frame:
+    """One rendered view; arrays are ``(H, W)`` unless noted, NaN (or -1, False) off the body.
+
+    radiance: float32 reflected radiance for unit solar irradiance (0 in shadow and off the body).
+    image: uint8 sensor output (None until a sensor exposed it).
+    xyz: ``(H, W, 3)`` float64 body-fixed surface point on the pixel-centre ray, metres.
+    depth: float32 z of the surface point in the camera frame, metres.
+    normal: ``(H, W, 3)`` float32 interpolated unit normal, body frame.
+    face: int32 index of the mesh face hit, -1 for none.
+    shadow: bool, surface pixels the Sun does not reach (cast shadow or facing away).
+    incidence_deg, emission_deg, phase_deg: float32 angles i, e, g at the surface point.
+    """
+
+    radiance: np.ndarray
+    xyz: np.ndarray
+    depth: np.ndarray
+    normal: np.ndarray
+    face: np.ndarray
+    shadow: np.ndarray
+    incidence_deg: np.ndarray
+    emission_deg: np.ndarray
+    phase_deg: np.ndarray
+    image: np.ndarray | None = None
+
+    @property
+    def mask(self) -> np.ndarray:
+        """``(H, W)`` bool, pixels that see the body."""
+        return self.face >= 0
+
+    def geometry(self) -> dict[str, np.ndarray]:
+        """The backplanes as stored in ``geometry/<id>.npz`` (float32 on disk)."""
+        return {"xyz": self.xyz.astype(np.float32), "depth": self.depth, "shadow": self.shadow,
+                "normal": self.normal, "face": self.face, "incidence_deg": self.incidence_deg,
+                "emission_deg": self.emission_deg, "phase_deg": self.phase_deg}
+
+
+def moller_trumbore(origins: np.ndarray, directions: np.ndarray, v0: np.ndarray, v1: np.ndarray,
+                    v2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ray–triangle intersection in float64: ``origins``, ``directions`` ``(N, 3)`` or ``(3,)``,
+    triangle corners ``(N, 3)``. Returns ``t, u, v`` ``(N,)`` with hit ``o + t d`` and barycentrics
+    ``(1 - u - v, u, v)``; ``t`` is NaN where the ray is parallel to the triangle's plane."""
+    e1 = v1 - v0
+    e2 = v2 - v0
+    p = np.cross(directions, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    tvec = origins - v0
+    q = np.cross(tvec, e1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        u = np.einsum("ij,ij->i", tvec, p) * inv
+        v = np.einsum("ij,ij->i", np.broadcast_to(directions, q.shape), q) * inv
+        t = np.einsum("ij,ij->i", e2, q) * inv
+    scale = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+    t[np.abs(det) <= 1e-14 * scale] = np.nan
+    return t, u, v
+
+
+class Renderer:
+    """Renders one body: ``mesh`` in metres (body-fixed), ``albedo`` ``(V,)`` per-vertex offset or None.
+
+    The Embree scene and normals are built once; keep one renderer per body (the job caches them).
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, albedo: np.ndarray | None = None, name: str = ""):
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise ValueError(f"renderer for {name or 'body'}: expected a non-empty trimesh.Trimesh")
+        self.name = name
+        self.mesh = mesh
+        self.vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        self.faces = np.asarray(mesh.faces, dtype=np.int64)
+        self.vertex_normals = np.asarray(mesh.vertex_normals, dtype=np.float64)
+        self.face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
+        if albedo is not None:
+            albedo = np.asarray(albedo, dtype=np.float64)
+            if albedo.shape != (len(self.vertices),):
+                raise ValueError(f"renderer for {name or 'body'}: albedo has shape {albedo.shape}, "
+                                 f"expected ({len(self.vertices)},) (one value per vertex)")
+        self.albedo = albedo
+        self.radius = float(np.linalg.norm(self.vertices, axis=1).max())
+        edges = mesh.edges_unique_length
+        # shadow-ray origin offset: far above float32 resolution, far below the relief
+        self.offset = 1e-3 * float(np.mean(edges))
+        if trimesh.ray.has_embree:
+            from trimesh.ray.ray_pyembree import RayMeshIntersector
+        else:  # pure-numpy fallback, slow for large meshes
+            from trimesh.ray.ray_triangle import RayMeshIntersector
+        self._rays = RayMeshIntersector(mesh)
+
+    @classmethod
+    def from_body(cls, body) -> "Renderer":
+        """From a :class:`astrofeat.world.shape.Body` (``mesh``, ``albedo``, ``name``)."""
+        return cls(body.mesh, getattr(body, "albedo", None), getattr(body, "name", ""))
+
+    # --- rays -------------------------------------------------------------------------------
+    def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """First hits of rays ``(N, 3)`` (origins may be one ``(3,)`` point). Returns ``face (N,)``
+        int64 (-1 = miss) and float64 ``t, u, v`` (NaN on a miss) recomputed on that face."""
+        directions = np.asarray(directions, dtype=np.float64)
+        origins = np.asarray(origins, dtype=np.float64)
+        o_full = np.broadcast_to(origins, directions.shape)
+        face = np.asarray(self._rays.intersects_first(o_full, directions), dtype=np.int64)
+        n = len(directions)
+        t = np.full(n, np.nan)
+        u = np.full(n, np.nan)
+        v = np.full(n, np.nan)
+        hit = np.flatnonzero(face >= 0)
+        if len(hit):
+            tri = self.faces[face[hit]]
+            o = origins if origins.ndim == 1 else origins[hit]
+            th, uh, vh = moller_trumbore(o, directions[hit], self.vertices[tri[:, 0]],
+                                         self.vertices[tri[:, 1]], self.vertices[tri[:, 2]])
+            bad = ~(th > 0)
+            face[hit[bad]] = -1
+            t[hit], u[hit], v[hit] = th, uh, vh
+            t[hit[bad]] = np.nan
+        return face, t, u, v
+
+    def occluded(self, points: np.ndarray, faces: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """``(N,)`` bool: does the mesh block the ray from each surface point ``(N, 3)`` (on face
+        ``faces (N,)``) along the unit ``direction (3,)``? The origin is lifted off its face."""
+        n_f = self.face_normals[faces]
+        side = np.sign(n_f @ direction)[:, None]
+        side[side == 0] = 1.0
+        origins = points + (self.offset * side) * n_f
+        d = np.broadcast_to(np.asarray(direction, np.float64), origins.shape)
+        return np.asarray(self._rays.intersects_any(origins, d), dtype=bool)
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """``(N,)`` bool: which points ``(N, 3)`` lie inside the (closed) mesh (ray parity test)."""
+        return np.asarray(self._rays.contains_points(np.asarray(points, np.float64)), dtype=bool)
+
+    def visible_from(self, points: np.ndarray, faces: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
+        """``(N,)`` bool: is each surface point ``(N, 3)`` on face ``faces (N,)`` seen unobstructed
+        from ``viewpoint (3,)``? The first hit along the ray must be the point's own face (or lie
+        within the shadow-ray offset of the point) and that face must face the viewpoint."""
+        points = np.asarray(points, np.float64)
+        viewpoint = np.asarray(viewpoint, np.float64)
+        out = np.zeros(len(points), dtype=bool)
+        if len(points) == 0:
+            return out
+        d = points - viewpoint
+        dist = np.linalg.norm(d, axis=1)
+        d /= dist[:, None]
+        front = np.einsum("ij,ij->i", self.face_normals[faces], d) < 0
+        hit_face, t, _, _ = self.cast(viewpoint, d)
+        same = hit_face == faces
+        near = np.abs(t - dist) <= self.offset
+        return front & (same | near)
+
+    # --- frames -----------------------------------------------------------------------------
+    def render(self, camera: Camera, pose: Pose, sun: np.ndarray,
+               reflectance: Reflectance | Callable | None = None) -> Frame:
+        """Render the body seen by ``camera`` at ``pose`` under the Sun direction ``sun (3,)`` (unit
+        vector from the body towards the Sun, body frame). ``reflectance`` defaults to Hapke 2012
+        with Table 3 parameters. Returns a :class:`Frame` (``image`` left for the sensor)."""
+        sun = np.asarray(sun, np.float64)
+        if sun.shape != (3,) or not np.isfinite(sun).all() or np.linalg.norm(sun) == 0:
+            raise ValueError(f"sun direction must be a finite non-zero 3-vector, got {sun}")
+        sun = sun / np.linalg.norm(sun)
+        reflectance = hapke() if reflectance is None else reflectance
+        H, W = camera.height, camera.width
+        R = pose.R
+        centre = np.asarray(pose.position, np.float64)
+        d_cam = camera.pixel_rays().reshape(-1, 3)
+        d_body = d_cam @ R  # R.T @ d per row: camera -> body
+        face, t, u, v = self.cast(centre, d_body)
+        hit = np.flatnonzero(face >= 0)
+
+        n_pix = H * W
+        xyz = np.full((n_pix, 3), np.nan)
+        depth = np.full(n_pix, np.nan, np.float32)
+        normal = np.full((n_pix, 3), np.nan, np.float32)
+        shadow = np.zeros(n_pix, bool)
+        radiance = np.zeros(n_pix, np.float32)
+        ang = {k: np.full(n_pix, np.nan, np.float32) for k in ("i", "e", "g")}
+
+        if len(hit):
+            th, uh, vh = t[hit], u[hit], v[hit]
+            fh = face[hit]
+            p = centre + th[:, None] * d_body[hit]
+            xyz[hit] = p
+            depth[hit] = th * d_cam[hit, 2]
+            tri = self.faces[fh]
+            # clamp barycentrics: an Embree hit near an edge may sit a hair outside its face
+            b1 = np.clip(uh, 0.0, 1.0)
+            b2 = np.clip(vh, 0.0, 1.0 - b1)
+            b0 = 1.0 - b1 - b2
+            n = (b0[:, None] * self.vertex_normals[tri[:, 0]] + b1[:, None] * self.vertex_normals[tri[:, 1]]
+                 + b2[:, None] * self.vertex_normals[tri[:, 2]])
+            n /= np.linalg.norm(n, axis=1, keepdims=True)
+            normal[hit] = n
+            to_cam = -d_body[hit]
+            mu0 = n @ sun
+            mu = np.einsum("ij,ij->i", n, to_cam)
+            cos_g = np.clip(to_cam @ sun, -1.0, 1.0)
+            g = np.arccos(cos_g)
+            ang["i"][hit] = np.degrees(np.arccos(np.clip(mu0, -1, 1)))
+            ang["e"][hit] = np.degrees(np.arccos(np.clip(mu, -1, 1)))
+            ang["g"][hit] = np.degrees(g)
+
+            dark = (mu0 <= 0) | (self.face_normals[fh] @ sun <= 0)
+            lit = np.flatnonzero(~dark)
+            if len(lit):
+                dark[lit[self.occluded(p[lit], fh[lit], sun)]] = True
+            shadow[hit] = dark
+            lit = np.flatnonzero(~dark)
+            if len(lit):
+                # smooth normals may tilt away from a camera that still sees the face: keep mu > 0
+                mu_l = np.maximum(mu[lit], 1e-3)
+                mu0_l = mu0[lit]
+                sin_i = np.sqrt(np.maximum(1 - mu0_l ** 2, 0))
+                sin_e = np.sqrt(np.maximum(1 - mu_l ** 2, 0))
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    cos_psi = (cos_g[lit] - mu0_l * mu_l) / (sin_i * sin_e)
+                cos_psi = np.where(sin_i * sin_e > 1e-9, np.clip(cos_psi, -1, 1), 1.0)
+                w_off = None
+                if self.albedo is not None:
+                    tl = tri[lit]
+                    w_off = (b0[lit] * self.albedo[tl[:, 0]] + b1[lit] * self.albedo[tl[:, 1]]
+                             + b2[lit] * self.albedo[tl[:, 2]])
+                r = reflectance(mu0_l, mu_l, g[lit], np.arccos(cos_psi), w_off)
+                r = np.nan_to_num(np.asarray(r, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+                radiance[hit[lit]] = np.maximum(r, 0.0)
+
+        return Frame(
+            radiance=radiance.reshape(H, W), xyz=xyz.reshape(H, W, 3), depth=depth.reshape(H, W),
+            normal=normal.reshape(H, W, 3), face=face.astype(np.int32).reshape(H, W),
+            shadow=shadow.reshape(H, W), incidence_deg=ang["i"].reshape(H, W),
+            emission_deg=ang["e"].reshape(H, W), phase_deg=ang["g"].reshape(H, W),
+        )
