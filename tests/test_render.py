@@ -190,7 +190,19 @@ def test_pairs_follow_the_scenario_ranges(scene):
         # both cameras look at the body and sit outside it
         for pose in (sc.pose1, sc.pose2):
             assert angle_between_deg(pose.boresight_body, -np.asarray(pose.position)) < 1e-4
-            assert np.linalg.norm(pose.position) > scene.radius
+            assert not scene.contains(np.asarray(pose.position)[None])[0]
+
+
+def test_first_image_fits_the_body_with_margin(scene):
+    cam = make_camera("tagcams-navcam", 96)
+    rng = np.random.default_rng(4)
+    for _ in range(4):
+        sc = sample_pair(rng, scene, cam, ScenarioConfig(fit_margin=0.1, fit_range=(1.0, 1.0)))
+        m = scene.render(cam, sc.pose1, sc.sun1, lambert()).mask
+        rows, cols = np.nonzero(m)
+        # inside a 10 % margin, and touching it on at least one side (no needless distance)
+        gap = min(rows.min(), cols.min(), 95 - rows.max(), 95 - cols.max())
+        assert 2 <= gap <= 7
 
 
 def test_eq17_distribution_and_easy_fraction():

@@ -3,7 +3,8 @@
 Paired pipeline (HAFE), :class:`PairAugmenter`:
 
 1. image 1: random scaling so that its shortest edge is ``min_edge``–``max_edge`` px (256–1024);
-2. image 2: the true relative scale is measured from the correspondences and image 2 is scaled so
+2. image 2: the true relative scale is measured from the correspondences (those of crop 1, whose
+   position depends on step 1 only and is drawn first) and image 2 is scaled so
    that the remaining scale difference is ``k_rnd`` with ``ln k_rnd ~ U(-ln k / 2, ln k / 2)``,
    ``k = 2^(1/4)`` (the pyramid factor used at inference);
 3. image 1: random crop, each position weighted by the correspondences inside it;
@@ -241,14 +242,25 @@ def transform_flow(flow: np.ndarray, A1: np.ndarray, A2: np.ndarray, crop1: tupl
 
 # ------------------------------------------------------------------ correspondence statistics
 
-def relative_scale(flow: np.ndarray) -> float:
-    """Median local scale of image 2 relative to image 1, ``sqrt|det J|`` of the flow's Jacobian
-    over 2x2 blocks of pixels that all have a correspondence; 1 when there are none."""
-    dx = flow[:-1, 1:] - flow[:-1, :-1]   # d flow / dx
-    dy = flow[1:, :-1] - flow[:-1, :-1]   # d flow / dy
-    det = dx[..., 0] * dy[..., 1] - dx[..., 1] * dy[..., 0]
-    det = det[np.isfinite(det)]
-    return float(np.sqrt(np.median(np.abs(det)))) if det.size else 1.0
+def local_scale(flow: np.ndarray) -> np.ndarray:
+    """(H, W) local scale of image 2 relative to image 1, ``sqrt|det J|`` of the flow's Jacobian from
+    forward differences; NaN where a 2x2 block of pixels lacks a correspondence (and on the last
+    row and column)."""
+    out = np.full(flow.shape[:2], np.nan, np.float64)
+    f = flow.astype(np.float64)
+    dx = f[:-1, 1:] - f[:-1, :-1]   # d flow / dx
+    dy = f[1:, :-1] - f[:-1, :-1]   # d flow / dy
+    out[:-1, :-1] = np.sqrt(np.abs(dx[..., 0] * dy[..., 1] - dx[..., 1] * dy[..., 0]))
+    return out
+
+
+def relative_scale(flow: np.ndarray, where: np.ndarray | None = None) -> float:
+    """Median :func:`local_scale` over the pixels ``where`` (bool (H, W); default all) that have one;
+    1 when there are none."""
+    s = local_scale(flow)
+    s = s[where] if where is not None else s.ravel()
+    s = s[np.isfinite(s)]
+    return float(np.median(s)) if s.size else 1.0
 
 
 def _histogram(pts: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
@@ -301,6 +313,12 @@ def random_window(hist: np.ndarray, crop: int, rng: np.random.Generator) -> tupl
     return int(ox0 + i), int(oy0 + j)
 
 
+def _in_window(pts: np.ndarray, offset: tuple[int, int], crop: int) -> np.ndarray:
+    """Which points (N, 2) fall, rounded to their pixel, in the crop window at ``offset``."""
+    x, y = np.rint(pts[:, 0]), np.rint(pts[:, 1])
+    return (x >= offset[0]) & (x < offset[0] + crop) & (y >= offset[1]) & (y < offset[1] + crop)
+
+
 def _valid_points(flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(src (N, 2), dst (N, 2)) float64 of the pixels of image 1 that have a correspondence."""
     ok = np.isfinite(flow).all(axis=-1)
@@ -347,16 +365,20 @@ class PairAugmenter:
         edge = rng.uniform(lo, max(lo, cfg.max_edge))                          # step 1
         size1 = _scaled_size(w1, h1, edge / min(w1, h1))
         S1 = scale_matrix((w1, h1), size1)
+        src, dst = _valid_points(flow)
+        src_s = apply_homography(S1, src)
+        # step 3 depends on step 1 only, so it is drawn first: step 2 can then measure the relative
+        # scale where it matters, on crop 1's correspondences (a perspective pair's scale varies)
+        off1 = random_window(_histogram(src_s, size1), c, rng)                # step 3
+        inside = _in_window(src_s, off1, c)
+        where = np.zeros((h1, w1), bool)
+        where[src[inside, 1].astype(np.intp), src[inside, 0].astype(np.intp)] = True
         log_k = math.log(cfg.pyramid_k) / 2                                    # step 2
         k_rnd = math.exp(rng.uniform(-log_k, log_k)) if log_k > 0 else 1.0
-        s2 = k_rnd * (size1[0] / w1) / relative_scale(flow)
-        size2 = _scaled_size(w2, h2, s2)
+        rel = relative_scale(flow, where) if inside.any() else relative_scale(flow)
+        size2 = _scaled_size(w2, h2, k_rnd * (size1[0] / w1) / rel)
         S2 = scale_matrix((w2, h2), size2)
-        src, dst = _valid_points(flow)
-        src_s, dst_s = apply_homography(S1, src), apply_homography(S2, dst)
-        off1 = random_window(_histogram(src_s, size1), c, rng)                # step 3
-        inside = ((np.rint(src_s[:, 0]) >= off1[0]) & (np.rint(src_s[:, 0]) < off1[0] + c)
-                  & (np.rint(src_s[:, 1]) >= off1[1]) & (np.rint(src_s[:, 1]) < off1[1] + c))
+        dst_s = apply_homography(S2, dst)
         off2 = best_window(_histogram(dst_s[inside], size2), c)                # step 4
         flip = bool(cfg.flip and rng.random() < 0.5)                           # step 5
         F = flip_matrix(c) if flip else np.eye(3)
@@ -399,8 +421,7 @@ def validation_pair(image1: np.ndarray, image2: np.ndarray, flow: np.ndarray, cf
     src, dst = _valid_points(flow)
     src_s, dst_s = apply_homography(S1, src), apply_homography(S2, dst)
     off1 = best_window(_histogram(src_s, size1), crop)
-    inside = ((np.rint(src_s[:, 0]) >= off1[0]) & (np.rint(src_s[:, 0]) < off1[0] + crop)
-              & (np.rint(src_s[:, 1]) >= off1[1]) & (np.rint(src_s[:, 1]) < off1[1] + crop))
+    inside = _in_window(src_s, off1, crop)
     off2 = best_window(_histogram(dst_s[inside], size2), crop)
     A1 = translation_matrix(-off1[0], -off1[1]) @ S1
     A2 = translation_matrix(-off2[0], -off2[1]) @ S2

@@ -1,6 +1,7 @@
 """``astrofeat dataset validate|info PATH``."""
 from __future__ import annotations
 
+import importlib
 import json
 from pathlib import Path
 
@@ -40,3 +41,4 @@ def info_cmd(path: Path = typer.Argument(..., help="dataset root"),
 
 def register(app: typer.Typer) -> None:
     app.add_typer(dataset_app, name="dataset")
+    importlib.import_module("astrofeat.data.mission_commands").register(app)

@@ -136,8 +136,8 @@ def exact_flow(xyz1: np.ndarray, camera2: Camera, pose2: Pose, renderer=None, fa
     A point gets a correspondence when it projects inside image 2 (``[-0.5, W - 0.5]``), lies in
     front of camera 2, and camera 2 sees it. Visibility comes from a ray test with ``renderer``
     (:meth:`astrofeat.world.render.Renderer.visible_from`, needs ``face1 (H1, W1)``), else from a
-    depth test against ``depth2 (H2, W2)`` at the nearest pixel with a tolerance of
-    ``depth_tolerance`` pixel extents; with neither, every projected point counts (no occlusion).
+    depth test against ``depth2 (H2, W2)``: the point's depth must lie within the range of the
+    four pixels around its projection, widened by ``depth_tolerance`` pixel extents; with neither, every projected point counts (no occlusion).
 
     Args:
         xyz1: ``(H1, W1, 3)`` body-fixed points (float64 for sub-1e-6 px precision).
@@ -172,12 +172,16 @@ def exact_flow(xyz1: np.ndarray, camera2: Camera, pose2: Pose, renderer=None, fa
         depth2 = np.asarray(depth2, np.float64)
         if depth2.shape != (camera2.height, camera2.width):
             raise ValueError(f"depth2: shape {depth2.shape}, camera 2 is {camera2.height}x{camera2.width}")
-        ui = np.clip(np.rint(uv[sel, 0]).astype(int), 0, camera2.width - 1)
-        vi = np.clip(np.rint(uv[sel, 1]).astype(int), 0, camera2.height - 1)
+        # the four pixels around the projection bracket the surface's depth there (slopes, limbs)
+        x0 = np.clip(np.floor(uv[sel, 0]).astype(int), 0, camera2.width - 2)
+        y0 = np.clip(np.floor(uv[sel, 1]).astype(int), 0, camera2.height - 2)
+        quad = np.stack([depth2[y0, x0], depth2[y0, x0 + 1], depth2[y0 + 1, x0], depth2[y0 + 1, x0 + 1]], axis=1)
         z = pc[sel, 2]
-        d_ref = depth2[vi, ui]
         tol = depth_tolerance * z / np.sqrt(camera2.fx * camera2.fy) + 1e-6 * z
-        vis = np.isfinite(d_ref) & (np.abs(z - d_ref) <= tol)
+        with np.errstate(invalid="ignore"):
+            lo = np.nanmin(np.where(np.isfinite(quad), quad, np.inf), axis=1)
+            hi = np.nanmax(np.where(np.isfinite(quad), quad, -np.inf), axis=1)
+        vis = (z >= lo - tol) & (z <= hi + tol)
         sel = sel[vis]
     flow.reshape(-1, 2)[idx[sel]] = uv[sel].astype(np.float32)
     return flow

@@ -104,8 +104,9 @@ def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, bor
     """Local maxima of the detection map (sec. III-D).
 
     det, qlt: (H, W) in [0, 1] (repeatability and reliability for R2D2-style networks; qlt all ones
-    where a network has none). The map is smoothed with a 3x3 box filter and every pixel equal to the
-    maximum of its 3x3 neighbourhood is a candidate; candidates whose raw detection output is below
+    where a network has none). The map is smoothed with a 3x3 box filter (removing the highest
+    spatial frequencies) and every pixel equal to the maximum of its 3x3 neighbourhood is a candidate
+    (ties: larger raw detection, then first in raster order); candidates whose raw detection output is below
     ``threshold`` or that lie within ``border`` pixels of the edge are dropped; the rest are ranked by
     the combined score det * qlt (highest first, ties by raster order).
 
@@ -115,8 +116,21 @@ def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, bor
     qlt = np.asarray(qlt, np.float32)
     if det.ndim != 2 or qlt.shape != det.shape:
         raise ValueError(f"nms_candidates: det and qlt must be (H, W) of one size, got {det.shape}, {qlt.shape}")
-    smooth = ndimage.uniform_filter(det, size=3, mode="nearest")
+    # ties of the smoothed map (a single-pixel peak smooths into a 3x3 plateau) go to the larger raw
+    # detection; a plateau of both (a saturated map) would make every pixel a maximum, so of tied
+    # neighbouring maxima only those without a tied maximum before them in raster order are kept
+    smooth = ndimage.uniform_filter(det.astype(np.float64), size=3, mode="nearest") + 1e-7 * det
     peaks = smooth == ndimage.maximum_filter(smooth, size=3, mode="nearest")
+    tied = np.zeros_like(peaks)
+    for dy, dx in ((-1, -1), (-1, 0), (-1, 1), (0, -1)):
+        prev = np.zeros_like(peaks)
+        ys = slice(max(-dy, 0), peaks.shape[0] + min(-dy, 0))
+        xs = slice(max(-dx, 0), peaks.shape[1] + min(-dx, 0))
+        yp = slice(max(dy, 0), peaks.shape[0] + min(dy, 0))
+        xp = slice(max(dx, 0), peaks.shape[1] + min(dx, 0))
+        prev[ys, xs] = peaks[yp, xp] & (smooth[yp, xp] == smooth[ys, xs])
+        tied |= prev
+    peaks &= ~tied
     peaks &= det >= threshold
     if border > 0:
         peaks[:border, :] = False
@@ -237,7 +251,7 @@ class DenseExtractor:
         if self.stride < 1 or self.size_multiple < 1 or self.size_multiple % self.stride:
             raise ValueError(f"DenseExtractor: size_multiple {self.size_multiple} must be a positive multiple "
                              f"of stride {self.stride}")
-        self.name = name or getattr(model, "name", None) or type(model).__name__
+        self.name = name or getattr(model, "arch_name", "") or getattr(model, "name", None) or type(model).__name__
         self._fingerprint = fingerprint
         if model is not None:
             model.eval()

@@ -45,8 +45,8 @@ def resolve_method(spec, detect: DetectConfig | None = None):
 
     try:
         model = load(text)
-    except ImportError as e:
-        raise ValueError(f"method {text!r}: not a baseline ({', '.join(BASELINES)}) and models cannot be "
-                         f"loaded ({e})") from None
+    except (ImportError, OSError, ValueError) as e:
+        raise ValueError(f"method {text!r} is not a baseline ({', '.join(BASELINES)}) and loads as no model: "
+                         f"{e}") from None
     name = Path(text).stem if Path(text).exists() else text
     return DenseExtractor(model, detect, name=name)

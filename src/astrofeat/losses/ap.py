@@ -89,7 +89,10 @@ class APLoss(nn.Module):
     # (the running sum of the triangular kernel). A single positive at t_p = l + f (l = its lower bin)
     # lies in bins l and l+1 with weights 1 - f and f, so only two cumulative counts are needed:
     #     AP = (1 - f)² / C_l + f / C_{l+1},   C_k = Σ_j ramp(k + 1 - t_j) over all entries j.
-    # This is exactly ``forward`` with one label, at O(Q M) work and no (Q, nq) scatter.
+    # With u_j = l + 1 - t_j = s_j / Δ + (l + 1 - max / Δ), linear in s_j (so a matrix product can
+    # produce it directly): C_l = Σ clamp(u, 0, 1) and C_{l+1} = Σ [clamp(u, -1, 0) + 1]; the lowest
+    # bin is open below, so for l = nq - 2, C_{l+1} counts every entry. This is exactly ``forward``
+    # with one label, at a few elementwise passes over (Q, M) and no (Q, nq) scatter.
 
     def bin_position(self, sim: Tensor) -> Tensor:
         """Position of ``sim`` on the descending bin axis, in [0, nq - 1] (bin k sits at k)."""
@@ -101,14 +104,26 @@ class APLoss(nn.Module):
         lower = t.detach().floor().clamp(max=self.nq - 2)
         return lower.long(), t - lower
 
+    def ramp_offset(self, lower: Tensor, dtype: torch.dtype) -> Tensor:
+        """``(Q,)`` offset ``o`` such that ``u = sim / delta + o`` (see above)."""
+        return lower.to(dtype) + 1.0 - self.max_sim / self.delta
+
+    def counts_from_ramp(self, u: Tensor, lower: Tensor, valid: Tensor | None = None) -> Tensor:
+        """``(Q, 2)``: ``C_l`` and ``C_{l+1}`` of entries with ramp argument ``u (Q, M)``."""
+        c_l = u.clamp(0.0, 1.0)
+        c_l1 = u.clamp(-1.0, 0.0)
+        if valid is None:
+            n = u.new_full((u.shape[0],), float(u.shape[1]))
+        else:
+            c_l, c_l1 = c_l * valid, c_l1 * valid
+            n = valid.sum(1).to(u.dtype)
+        c_l1 = torch.where(lower == self.nq - 2, n, c_l1.sum(1) + n)
+        return torch.stack((c_l.sum(1), c_l1), dim=1)
+
     def cumulative_counts(self, sim: Tensor, lower: Tensor, valid: Tensor | None = None) -> Tensor:
         """``(Q, 2)``: ``C_l`` and ``C_{l+1}`` of entries ``sim (Q, M)`` (optionally only where ``valid``)."""
-        u = lower.to(sim.dtype)[:, None] + 1.0 - self.bin_position(sim)
-        c_l = u.clamp(0.0, 1.0)
-        c_l1 = (u + 1.0).clamp(0.0, 1.0)
-        if valid is not None:
-            c_l, c_l1 = c_l * valid, c_l1 * valid
-        return torch.stack((c_l.sum(1), c_l1.sum(1)), dim=1)
+        u = sim / self.delta + self.ramp_offset(lower, sim.dtype)[:, None]
+        return self.counts_from_ramp(u, lower, valid)
 
     @staticmethod
     def ap_from_counts(share: Tensor, neg_counts: Tensor) -> Tensor:

@@ -64,7 +64,7 @@ class R2D2LossConfig:
     query_ratio: float = 1 / 64  # queries per valid image-1 pixel
     distractor_ratio: float = 1 / 64  # distractors per image-2 pixel of the batch
     nq: int = 20  # AP quantisation bins
-    ap_chunk_elements: int = 4_194_304  # similarities per checkpointed chunk (memory, not results)
+    ap_chunk_elements: int = 524_288  # similarities per checkpointed chunk (memory, not results)
 
     def __post_init__(self) -> None:
         checks = [
@@ -319,12 +319,14 @@ class R2D2Loss(nn.Module):
         """
         lower, share = self.ap.positive_bins(pos_sim)
         counts = self.ap.cumulative_counts(neg_sim, lower, neg_valid)
-        dis_sim = q_des @ d_des.T  # (Qc, N_d)
-        counts = counts + self.ap.cumulative_counts(dis_sim, lower)
+        # the ramp argument of APLoss straight from one matrix product: u = sim / Δ + o
+        offset = self.ap.ramp_offset(lower, q_des.dtype)[:, None]
+        u = torch.addmm(offset, q_des, d_des.T, alpha=1.0 / self.ap.delta)  # (Qc, N_d)
+        counts = counts + self.ap.counts_from_ramp(u, lower)
         if own_d_xy.shape[0] > 0:
             # this pair's distractors inside the r_neg disc are not negatives: take them back out
             d2 = ((own_d_xy[None, :, :] - q_xy2[:, None, :]) ** 2).sum(-1)
             near = d2 < self.config.r_neg ** 2
-            own = dis_sim[:, own_start:own_start + own_d_xy.shape[0]]
-            counts = counts - self.ap.cumulative_counts(own, lower, near)
+            own = u[:, own_start:own_start + own_d_xy.shape[0]]
+            counts = counts - self.ap.counts_from_ramp(own, lower, near)
         return self.ap.ap_from_counts(share, counts)

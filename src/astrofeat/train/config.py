@@ -12,6 +12,7 @@ from typing import Any, List, Optional, Sequence
 
 from astrofeat.config import load_config
 from astrofeat.data.augment import AugmentConfig
+from astrofeat.world.job import RenderConfig
 
 LOSSES = ("r2d2", "disk", "distill")
 
@@ -58,8 +59,9 @@ class DataSection:
     datasets: roots of pair datasets (format v1) to train on (their ``train`` split; LAFE uses every
         image not held out by a val/test pair). Never Eros or 67P (DESIGN.md).
     val_datasets: roots to validate on (their ``val`` split); empty = the ``val`` split of ``datasets``.
-    render: optional YAML render spec for ``astrofeat render``: rendered into ``<out>/data`` first
-        when ``datasets`` is empty (so a config can name a synthetic world instead of files).
+    render: a synthetic world instead of files (:class:`astrofeat.world.job.RenderConfig`, the
+        settings of ``astrofeat render``): used when ``datasets`` is empty, rendered once into
+        ``<out>/data`` (the render job resumes if killed) with its ``val`` split for validation.
     crop: training crop size c (paper: 224 HAFE, 448 LAFE). val_crop: 0 = ``crop``.
     val_max: validation pairs (HAFE) / images (LAFE) used, a fixed subset; 0 = all.
     homography_pairs: train also on H_rnd pairs (eq. 14) made from images that belong to no pair.
@@ -68,7 +70,7 @@ class DataSection:
 
     datasets: List[str] = field(default_factory=list)
     val_datasets: List[str] = field(default_factory=list)
-    render: Optional[str] = None
+    render: Optional[RenderConfig] = None
     crop: int = 224
     val_crop: int = 0
     val_max: int = 64
@@ -143,6 +145,8 @@ class TrainConfig:
                 raise ValueError(f"train.{k}: must be >= 1, got {getattr(o, k)}")
         if o.lr <= 0 or o.weight_decay < 0:
             raise ValueError(f"train: lr must be > 0 and weight_decay >= 0, got {o.lr}, {o.weight_decay}")
+        # YAML 1.1 reads a bare on/off as a boolean, which reaches this str field as "True"/"False"
+        self.runtime.bf16 = {"true": "on", "false": "off"}.get(str(self.runtime.bf16).lower(), self.runtime.bf16)
         if self.runtime.bf16 not in ("auto", "on", "off"):
             raise ValueError(f"runtime.bf16: {self.runtime.bf16!r} is not one of auto, on, off")
         if self.runtime.device.split(":")[0] not in ("cpu", "cuda"):

@@ -237,12 +237,12 @@ class Trainer:
         d = self.cfg.data
         if d.datasets:
             return list(d.datasets)
-        from astrofeat.world.job import RenderConfig, render_dataset
+        from astrofeat.world.job import render_dataset
 
         # a synthetic world instead of files: render it once (the job resumes if killed)
         root = self.out / "data"
         if self.is_main and not (root / "dataset.json").is_file():
-            render_dataset(root, load_config(RenderConfig, d.render))
+            render_dataset(root, d.render)
         self._barrier()
         return [str(root)]
 

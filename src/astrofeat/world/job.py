@@ -165,6 +165,12 @@ def body_and_renderer(cfg: RenderConfig, body_seed: int):
     return entry
 
 
+def body_label(spec: str, name: str, body_seed: int) -> str:
+    """The ``body`` column: each seed of a procedural body is a different body (``procedural-auto-3``);
+    a shape model stays itself whatever seed varied its added detail (``bennu``)."""
+    return f"{name}-{body_seed}" if spec.strip().lower().startswith("procedural") else name
+
+
 # --- one pair ----------------------------------------------------------------------------------
 
 @dataclass
@@ -194,7 +200,7 @@ def render_pair_arrays(cfg: RenderConfig, index: int) -> RenderedPair:
     from astrofeat.world.hapke import HapkeParams
     from astrofeat.world.render import hapke
     from astrofeat.world.scenario import ScenarioError, sample_pair
-    from astrofeat.world.sensor import Sensor
+    from astrofeat.world.sensor import Sensor, to_uint8
 
     body_seed = cfg.body_seeds[index % len(cfg.body_seeds)]
     body, renderer = body_and_renderer(cfg, body_seed)
@@ -225,8 +231,9 @@ def render_pair_arrays(cfg: RenderConfig, index: int) -> RenderedPair:
             continue
         sensor = Sensor()
         for f in (f1, f2):
-            f.image = sensor.to_uint8(sensor.expose(f.radiance, rng))
-        return RenderedPair(index, body.name, camera, sc, f1, f2, flow, params)
+            # stars only where the sky is visible, not in shadows on the body
+            f.image = to_uint8(sensor.expose(f.radiance, rng, sky_mask=~f.mask))
+        return RenderedPair(index, body_label(cfg.body, body.name, body_seed), camera, sc, f1, f2, flow, params)
     common = max(set(reasons), key=reasons.count) if reasons else "scenario"
     raise ScenarioError(
         f"pair {index}: no acceptable pair of body {body.name!r} in {cfg.max_tries} draws "
@@ -344,8 +351,11 @@ def _run_ray(cfg: RenderConfig, pending: list[int], out: Path) -> Iterator[int]:
 
 
 def assign_splits(n: int, seed: int, split_val: float) -> list[str]:
-    """Split of each of ``n`` pairs: ``round(n * split_val)`` val pairs chosen by the master seed."""
+    """Split of each of ``n`` pairs: ``round(n * split_val)`` val pairs (at least one when
+    ``split_val > 0`` and ``n > 1``) chosen by the master seed."""
     n_val = int(round(n * split_val))
+    if split_val > 0 and n > 1:
+        n_val = max(n_val, 1)
     order = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5B117])).permutation(n)
     splits = ["train"] * n
     for i in order[:n_val]:

@@ -142,6 +142,27 @@ class Renderer:
         else:  # pure-numpy fallback, slow for large meshes
             from trimesh.ray.ray_triangle import RayMeshIntersector
         self._rays = RayMeshIntersector(mesh)
+        self._pixel_rays: dict[Camera, np.ndarray] = {}
+        self._hull: np.ndarray | None = None
+
+    @property
+    def hull_vertices(self) -> np.ndarray:
+        """``(K, 3)`` vertices of the convex hull: the extreme points of any projection."""
+        if self._hull is None:
+            try:
+                self._hull = np.asarray(self.mesh.convex_hull.vertices, np.float64)
+            except Exception:  # qhull can fail on degenerate input; all vertices are as good
+                self._hull = self.vertices
+        return self._hull
+
+    def pixel_rays(self, camera: Camera) -> np.ndarray:
+        """``(H*W, 3)`` unit pixel-centre rays of ``camera`` in its frame (cached per camera)."""
+        rays = self._pixel_rays.get(camera)
+        if rays is None:
+            if len(self._pixel_rays) > 4:
+                self._pixel_rays.clear()
+            rays = self._pixel_rays[camera] = camera.pixel_rays().reshape(-1, 3)
+        return rays
 
     @classmethod
     def from_body(cls, body) -> "Renderer":
@@ -204,6 +225,23 @@ class Renderer:
         near = np.abs(t - dist) <= self.offset
         return front & (same | near)
 
+    def _pixels_in_view(self, camera: Camera, pose: Pose) -> np.ndarray:
+        """Flat indices of the pixels in the bounding box of the body's projected convex hull
+        (all pixels when part of the hull is behind the camera)."""
+        H, W = camera.height, camera.width
+        pc = pose.to_camera(self.hull_vertices)
+        if not (pc[:, 2] > 0).all():
+            return np.arange(H * W)
+        uv = camera.project(pc)
+        x0, y0 = np.floor(uv.min(axis=0)).astype(int) - 1
+        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + 1
+        x0, x1 = max(x0, 0), min(x1, W - 1)
+        y0, y1 = max(y0, 0), min(y1, H - 1)
+        if x1 < x0 or y1 < y0:
+            return np.zeros(0, np.int64)
+        ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+        return (ys * W + xs).ravel()
+
     # --- frames -----------------------------------------------------------------------------
     def render(self, camera: Camera, pose: Pose, sun: np.ndarray,
                reflectance: Reflectance | Callable | None = None) -> Frame:
@@ -218,12 +256,19 @@ class Renderer:
         H, W = camera.height, camera.width
         R = pose.R
         centre = np.asarray(pose.position, np.float64)
-        d_cam = camera.pixel_rays().reshape(-1, 3)
+        d_cam = self.pixel_rays(camera)
         d_body = d_cam @ R  # R.T @ d per row: camera -> body
-        face, t, u, v = self.cast(centre, d_body)
+        # only pixels inside the projected convex hull's bounding box can see the body
+        n_pix = H * W
+        face = np.full(n_pix, -1, np.int64)
+        t = np.full(n_pix, np.nan)
+        u = np.full(n_pix, np.nan)
+        v = np.full(n_pix, np.nan)
+        box = self._pixels_in_view(camera, pose)
+        if len(box):
+            face[box], t[box], u[box], v[box] = self.cast(centre, d_body[box])
         hit = np.flatnonzero(face >= 0)
 
-        n_pix = H * W
         xyz = np.full((n_pix, 3), np.nan)
         depth = np.full(n_pix, np.nan, np.float32)
         normal = np.full((n_pix, 3), np.nan, np.float32)

@@ -1,7 +1,7 @@
 """Pair scenarios of the synthetic world: two camera poses and two Sun directions (sec. IV-B, IV-C).
 
 First image: a random attitude (camera direction uniform on the sphere, random roll) at a distance
-where the body's bounding sphere fits the field of view with a margin, or optionally a surface
+where the whole body (its convex hull) fits the image with a margin, or optionally a surface
 close-up; the Sun at a phase angle in 0-90 deg (direction uniform over that cap).
 
 Second image: the camera swings about the same target point by the viewpoint change (10-30 deg by
@@ -90,8 +90,8 @@ class ScenarioConfig:
     light: light mode or mix (see module docstring).
     alpha_max_deg, beta_max_deg: eq. 17 limits (45, 180).
     phase_range_deg: allowed phase angle of both images at the target (0-90).
-    fit_margin: the body's bounding sphere spans at most ``1 - fit_margin`` of the half field of view.
-    fit_range: first-image distance as a multiple of the fitting distance.
+    fit_margin: the whole body stays inside ``1 - fit_margin`` of the image half-size, each side.
+    fit_range: first-image distance as a multiple of the smallest fitting distance.
     close_up: probability that the first image is a surface close-up instead of the whole body.
     close_up_altitude: close-up camera height above the target point, in body radii.
     close_up_tilt_deg: largest angle between the close-up viewing direction and the surface normal.
@@ -272,10 +272,21 @@ def perturb_light(sun: np.ndarray, axis: np.ndarray, alpha_deg: float, beta_deg:
 
 # --- sampling ----------------------------------------------------------------------------------
 
-def fit_distance(radius: float, camera: Camera, margin: float) -> float:
-    """Distance at which a sphere of ``radius`` spans ``1 - margin`` of the smaller half field of view."""
-    half = min(math.atan((camera.width / 2) / camera.fx), math.atan((camera.height / 2) / camera.fy))
-    return radius / math.sin((1.0 - margin) * half)
+def fit_distance(points: np.ndarray, target: np.ndarray, R_bc: np.ndarray, camera: Camera, margin: float) -> float:
+    """Smallest distance from ``target`` along the boresight at which every point ``(N, 3)`` (e.g.
+    the body's convex hull) projects inside the image, keeping ``margin`` of the half-size free on
+    each side (a camera with rotation ``R_bc`` looking at ``target``)."""
+    p = (np.asarray(points, np.float64) - target) @ R_bc.T  # camera-frame offsets from the target
+    s = 1.0 - margin
+    # free room from the principal point to each image edge, as tangents
+    tl = s * (camera.cx + 0.5) / camera.fx
+    tr = s * (camera.width - 0.5 - camera.cx) / camera.fx
+    tt = s * (camera.cy + 0.5) / camera.fy
+    tb = s * (camera.height - 0.5 - camera.cy) / camera.fy
+    # x / (z + d) <= t  <=>  d >= x / t - z, per side
+    need = np.maximum.reduce([p[:, 0] / tr, -p[:, 0] / tl, p[:, 1] / tb, -p[:, 1] / tt]) - p[:, 2]
+    # and every point in front of the camera
+    return float(max(need.max(), 1.01 * (-p[:, 2]).max()))
 
 
 def _first_view(rng, scene, camera: Camera, cfg: ScenarioConfig):
@@ -292,9 +303,7 @@ def _first_view(rng, scene, camera: Camera, cfg: ScenarioConfig):
         u1 = rotation_about(_perpendicular(n, rng), tilt) @ n
         d1 = scene.radius * rng.uniform(*cfg.close_up_altitude)
         return target, u1, d1, True, int(face[0])
-    u1 = _random_unit(rng)
-    d1 = fit_distance(scene.radius, camera, cfg.fit_margin) * rng.uniform(*cfg.fit_range)
-    return np.zeros(3), u1, d1, False, -1
+    return np.zeros(3), _random_unit(rng), None, False, -1
 
 
 def _pose_looking(target: np.ndarray, u: np.ndarray, dist: float, R_bc: np.ndarray) -> Pose:
@@ -314,7 +323,7 @@ def _camera_ok(scene, pose: Pose, target: np.ndarray, target_face: int) -> bool:
 
 def sample_pair(rng: np.random.Generator, scene, camera: Camera, cfg: ScenarioConfig) -> PairScenario:
     """Draw one pair scenario for ``scene`` (a :class:`astrofeat.world.render.Renderer`: ``radius``,
-    ``cast``, ``contains``, ``visible_from``, ``face_normals``) seen through ``camera``.
+    ``hull_vertices``, ``cast``, ``contains``, ``visible_from``, ``face_normals``) seen through ``camera``.
 
     Resamples when a camera would sit inside the body, a close-up target is hidden, or no light
     perturbation keeps the phase in range; raises :class:`ScenarioError` after ``cfg.max_tries``.
@@ -332,6 +341,8 @@ def sample_pair(rng: np.random.Generator, scene, camera: Camera, cfg: ScenarioCo
         R1 = np.stack([x, np.cross(b1, x), b1])
         if cfg.upright:
             R1 = _upright(R1)
+        if d1 is None:  # the whole body in view, with a margin
+            d1 = fit_distance(scene.hull_vertices, target, R1, camera, cfg.fit_margin) * rng.uniform(*cfg.fit_range)
         pose1 = _pose_looking(target, u1, d1, R1)
         if not _camera_ok(scene, pose1, target, tface):
             continue

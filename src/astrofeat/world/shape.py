@@ -51,6 +51,32 @@ class ShapeError(ValueError):
 
 # ---------------------------------------------------------------------------------------- files
 
+def _parse_obj_fast(lines: list[str]) -> tuple[np.ndarray, np.ndarray, int, int] | None:
+    """Bulk parse of the common case (plain ``v x y z`` and ``f a b c`` lines, positive indices);
+    ``None`` whenever anything is unusual, so that the strict parser finds and names the problem."""
+    vl, fl = [], []
+    for raw in lines:
+        if raw.startswith("v "):
+            vl.append(raw[2:])
+        elif raw.startswith("f "):
+            fl.append(raw[2:])
+        elif raw.strip() and not raw.lstrip().startswith("#"):
+            return None
+    if not vl or not fl:
+        return None
+    vt, ft = " ".join(vl).split(), " ".join(fl).split()
+    if len(vt) != 3 * len(vl) or len(ft) != 3 * len(fl):
+        return None
+    try:
+        V = np.array(vt, dtype=np.float64).reshape(-1, 3)
+        F = np.array(ft, dtype=np.int64).reshape(-1, 3) - 1
+    except ValueError:
+        return None
+    ok = (np.isfinite(V).all() and F.min() >= 0 and F.max() < len(V)
+          and not ((F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])).any())
+    return (V, F, len(V), len(F)) if ok else None
+
+
 def _parse_obj(path: Path) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Vertices ``(V, 3)`` and triangles ``(F, 3)`` (0-based) of an OBJ file, plus the number of
     ``v`` and ``f`` lines. Polygons are fan-triangulated; ``a/b/c`` forms and negative (relative)
@@ -63,7 +89,11 @@ def _parse_obj(path: Path) -> tuple[np.ndarray, np.ndarray, int, int]:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
         raise ShapeError(f"{path}: not a text OBJ file ({e})") from None
-    for lineno, raw in enumerate(text.splitlines(), 1):
+    lines = text.splitlines()
+    fast = _parse_obj_fast(lines)
+    if fast is not None:
+        return fast
+    for lineno, raw in enumerate(lines, 1):
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue
@@ -237,7 +267,7 @@ def _contact_binary_points(u: np.ndarray, rng: np.random.Generator, seed: int) -
     r1 = np.array([1.0, rng.uniform(0.65, 0.9), rng.uniform(0.55, 0.8)])
     size2 = rng.uniform(0.5, 0.85)
     r2 = size2 * np.array([1.0, rng.uniform(0.7, 0.95), rng.uniform(0.6, 0.9)])
-    dist = (r1[0] + r2[0]) * rng.uniform(0.78, 0.9)  # centres closer than the sum: the lobes overlap
+    dist = (r1[0] + r2[0]) * rng.uniform(0.84, 0.95)  # centres closer than the sum: the lobes overlap
     c1 = np.array([-dist * r2[0] / (r1[0] + r2[0]), 0.0, 0.0])
     c2 = c1 + np.array([dist, 0.0, 0.0])
     tilt = rng.uniform(-0.35, 0.35)  # the small lobe leans, as 67P's head does
@@ -245,7 +275,7 @@ def _contact_binary_points(u: np.ndarray, rng: np.random.Generator, seed: int) -
     rot2 = np.array([[ct, 0.0, st], [0.0, 1.0, 0.0], [-st, 0.0, ct]])
     overlap_lo, overlap_hi = c2[0] - r2[0], c1[0] + r1[0]
     origin = np.array([0.5 * (overlap_lo + overlap_hi), 0.0, 0.0])
-    k = 0.35 * r2[0]  # blend width: sets the neck's fillet
+    k = 0.25 * r2[0]  # blend width: sets the neck's fillet
 
     def sdf(p: np.ndarray) -> np.ndarray:
         d1 = _ellipsoid_sdf(p - c1, r1)
@@ -255,11 +285,11 @@ def _contact_binary_points(u: np.ndarray, rng: np.random.Generator, seed: int) -
 
     # outermost crossing along each ray: coarse march, then bisection
     t_max = 2.5 * r1[0] + dist
-    steps = np.linspace(0.0, t_max, 33)
+    steps = np.linspace(0.0, t_max, 21)
     inside = np.stack([sdf(origin + t * u) < 0 for t in steps], axis=1)  # (V, S)
     last_in = inside.shape[1] - 1 - np.argmax(inside[:, ::-1], axis=1)
     lo, hi = steps[last_in], steps[np.minimum(last_in + 1, len(steps) - 1)]
-    for _ in range(22):  # brackets shrink to t_max / 32 / 2^22: far below a vertex spacing
+    for _ in range(22):  # brackets shrink to t_max / 20 / 2^22: far below a vertex spacing
         mid = 0.5 * (lo + hi)
         neg = sdf(origin + mid[:, None] * u) < 0
         lo, hi = np.where(neg, mid, lo), np.where(neg, hi, mid)
@@ -294,9 +324,10 @@ def _add_detail(mesh: trimesh.Trimesh, rng: np.random.Generator, seed: int, radi
     h = fractal_heights(V, seed + 101, fractal_amplitude * relief, feature_max, 2.0 * edge)
     c_lo, c_hi = 2.5 * edge, max(feature_max, 3.0 * edge)
     n_c = min(count_for_coverage(total, c_lo, c_hi, 2.0, crater_coverage), 20000)
-    h = crater_heights(V, N, area, rng, n_c, c_lo, c_hi, depth_ratio=(0.08 * relief, 0.18 * relief),
+    # depth/diameter from degraded (0.05) to fresh (0.18) simple craters
+    h = crater_heights(V, N, area, rng, n_c, c_lo, c_hi, depth_ratio=(0.05 * relief, 0.18 * relief),
                        rim_ratio=0.035 * relief, base=h, tree=tree)
-    b_lo, b_hi = 1.6 * edge, max(0.25 * feature_max, 2.0 * edge)
+    b_lo, b_hi = 1.6 * edge, max(0.4 * feature_max, 2.0 * edge)
     n_b = min(count_for_coverage(total, b_lo, b_hi, 3.0, boulder_coverage), 20000)
     h = boulder_heights(V, N, area, rng, n_b, b_lo, b_hi, aspect=(0.45 * relief, 0.85 * relief),
                         seed=seed + 202, base=h, tree=tree)
@@ -341,7 +372,8 @@ def procedural_body(seed: int, kind: str = "auto", radius_m: float = 250.0, subd
     if kind == "auto":
         kind = "contact-binary" if rng.uniform() < 1.0 / 3.0 else "rubble"
     sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
-    u = sphere.vertices / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
+    u = np.array(sphere.vertices, dtype=np.float64)  # a plain array: trimesh's TrackedArray hashes on writes
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
     pts = _rubble_points(u, rng, seed) if kind == "rubble" else _contact_binary_points(u, rng, seed)
     base = _recentre(_mesh(pts, sphere.faces), radius_m)
     edge = float(base.edges_unique_length.mean())
@@ -379,8 +411,8 @@ def refine(mesh: trimesh.Trimesh, seed: int, target_faces: int = 300_000, relief
     rng = np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x72656669]))
     radius = float(np.linalg.norm(fine.vertices, axis=1).max())
     out = _add_detail(fine, rng, seed, radius, feature_max=1.5 * coarse_edge, edge=coarse_edge / 2**levels,
-                      relief=relief, crater_coverage=0.4, boulder_coverage=0.15,
-                      fractal_amplitude=0.08 * coarse_edge)
+                      relief=relief, crater_coverage=0.3, boulder_coverage=0.25,
+                      fractal_amplitude=0.12 * coarse_edge)
     out.metadata.update({k: v for k, v in mesh.metadata.items() if isinstance(v, (str, int, float))})
     out.metadata.update({"refine_levels": levels, "seed": int(seed)})
     return out

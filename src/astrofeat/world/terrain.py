@@ -45,21 +45,19 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
 
 def _footprints(tree: cKDTree, vertices: np.ndarray, normals: np.ndarray, centre_idx: np.ndarray,
                 reach: np.ndarray):
-    """For each feature, the vertices within ``reach`` on the same side of the surface and their
-    distance in the feature's tangent plane."""
+    """For each feature ``k``: the vertices ``idx`` within ``reach[k]`` on the same side of the
+    surface, and their offsets ``(len(idx), 3)`` from the centre projected on its tangent plane."""
     centres = vertices[centre_idx]
     for k, (c, n, rad) in enumerate(zip(centres, normals[centre_idx], reach)):
         idx = np.asarray(tree.query_ball_point(c, rad), dtype=np.int64)
         if idx.size == 0:
-            yield k, idx, idx.astype(float)
+            yield k, idx, np.zeros((0, 3))
             continue
         d = vertices[idx] - c
         along = d @ n
         # skip the far side of thin parts (necks, ridges): normals must agree, heights stay small
         keep = (normals[idx] @ n > 0.3) & (np.abs(along) < 0.8 * rad)
-        idx = idx[keep]
-        d = d[keep] - along[keep, None] * n
-        yield k, idx, np.linalg.norm(d, axis=1)
+        yield k, idx[keep], d[keep] - along[keep, None] * n
 
 
 def sample_sites(rng: np.random.Generator, weights: np.ndarray, n: int) -> np.ndarray:
@@ -90,11 +88,11 @@ def crater_heights(vertices: np.ndarray, normals: np.ndarray, vertex_area: np.nd
     radii = power_law_radii(rng, n, r_min, r_max, slope)
     sites = sample_sites(rng, vertex_area, n)
     q = rng.uniform(*depth_ratio, size=n)
-    for k, idx, d in _footprints(tree, vertices, normals, sites, 2.2 * radii):
+    for k, idx, off in _footprints(tree, vertices, normals, sites, 2.2 * radii):
         if idx.size == 0:
             continue
         R = radii[k]
-        x = d / R
+        x = np.linalg.norm(off, axis=1) / R
         D, H = 2.0 * q[k] * R, 2.0 * rim_ratio * R
         prof = np.where(x < 1.0, -D + (D + H) * x * x, H * (1.0 - np.clip((x - 1.0) / 1.2, 0, 1)) ** 3)
         inside = x < 1.0
@@ -109,12 +107,14 @@ def boulder_heights(vertices: np.ndarray, normals: np.ndarray, vertex_area: np.n
                     rng: np.random.Generator, n: int, r_min: float, r_max: float, slope: float = 3.0,
                     aspect: tuple[float, float] = (0.5, 0.9), seed: int = 0,
                     base: np.ndarray | None = None, tree: cKDTree | None = None) -> np.ndarray:
-    """Height field of ``n`` boulders: lumpy half-buried domes ``h = A R (1 - x^2)^0.6 (1 + 0.35 n)``.
+    """Height field of ``n`` boulders: elongated, flat-topped, lumpy blocks.
 
-    ``x = d / R`` is the tangent-plane distance over the boulder radius, ``A`` the height/radius
-    ratio drawn from ``aspect``, and ``n`` ridged noise at a wavelength of ``R`` that makes each
-    boulder angular. A boulder rests on the mean height of the ground under it and never lowers
-    that ground. Returns ``(V,)`` heights (``base`` plus boulders).
+    In the boulder's tangent plane, ``x`` is the elliptical distance (axes ``R`` and ``q R``,
+    ``q`` in [0.55, 1], random orientation) divided by ``1 + 0.25 n1`` (an irregular outline);
+    the height is ``h = A R (1 - x^p)^0.5 (1 + 0.3 n2)`` with ``A`` drawn from ``aspect``, ``p`` in
+    [2, 4] (steeper sides for larger ``p``), ``n1`` gradient noise and ``n2`` ridged noise on the
+    scale of ``R`` (facets). A boulder rests on the mean height of the ground under it, blending
+    to the ground at its edge, and never lowers it. Returns ``(V,)`` heights (``base`` plus boulders).
     """
     h = np.zeros(len(vertices)) if base is None else np.array(base, dtype=np.float64)
     if n <= 0:
@@ -123,18 +123,32 @@ def boulder_heights(vertices: np.ndarray, normals: np.ndarray, vertex_area: np.n
     radii = power_law_radii(rng, n, r_min, r_max, slope)
     sites = sample_sites(rng, vertex_area, n)
     amp = rng.uniform(*aspect, size=n)
+    ratio = rng.uniform(0.55, 1.0, size=n)
+    power = rng.uniform(2.0, 4.0, size=n)
+    spin = rng.normal(size=(n, 3))
     offsets = rng.uniform(0.0, 256.0, size=(n, 3))
     field = GradientNoise(seed)  # one field, seen through a different offset by each boulder
-    for k, idx, d in _footprints(tree, vertices, normals, sites, radii):
+    reach = 1.3 * radii  # room for the noisy outline
+    for k, idx, off in _footprints(tree, vertices, normals, sites, reach):
         if idx.size == 0:
             continue
         R = radii[k]
-        x = np.clip(d / R, 0.0, 1.0)
+        nrm = normals[sites[k]]
+        t1 = np.cross(nrm, spin[k])
+        t1 /= max(np.linalg.norm(t1), 1e-12)
+        t2 = np.cross(nrm, t1)
         local = vertices[idx] / R + offsets[k]
-        lump = 0.6 * (1.0 - 2.0 * np.abs(field(local))) + 0.4 * (1.0 - 2.0 * np.abs(field(2.0 * local)))
-        dome = amp[k] * R * (1.0 - x * x) ** 0.6 * (1.0 + 0.35 * lump)
+        outline = 1.0 + 0.25 * field(0.8 * local)
+        x = np.sqrt((off @ t1) ** 2 + ((off @ t2) / ratio[k]) ** 2) / (R * outline)
+        inside = x < 1.0
+        if not inside.any():
+            continue
+        idx, x, local = idx[inside], x[inside], local[inside]
+        facets = 1.0 - 2.0 * np.abs(field(1.7 * local + 50.0))
+        dome = amp[k] * R * np.sqrt(1.0 - x ** power[k]) * (1.0 + 0.3 * facets)
         ground = h[idx]
-        h[idx] = np.maximum(ground, ground.mean() + dome)
+        level = ground + (ground.mean() - ground) * _smoothstep(2.0 * (1.0 - x))
+        h[idx] = np.maximum(ground, level + dome)
     return h
 
 

@@ -217,11 +217,14 @@ def camera_from_kernels(pool: dict, code: int, detector: tuple[int, int], path: 
             pitch = get("PIXEL_PITCH") or get("PIXEL_SIZE")
             if pitch is None:
                 raise MissionReadError(path, f"INS{code}_ITRANSS", "missing keyword (no pixel scale)", "missing-keyword")
-            kx = ky = 1.0 / float(pitch)
+            pitch = np.atleast_1d(np.asarray(pitch, float))
+            kx, ky = 1.0 / float(pitch[0]), 1.0 / float(pitch[-1])
+            if kx > 1e4:  # pitch in metres or microns instead of mm: AMICA's kernel uses metres
+                kx, ky = kx / 1000.0, ky / 1000.0
         else:
             kx, ky = float(np.hypot(its[1], its[2])), float(np.hypot(itl[1], itl[2]))
         fl = float(fl)
-        if fl * kx < 10:  # FOCAL_LENGTH given in metres (TAGCAMS): a < 10 px focal length is no camera
+        if fl * max(kx, ky) < 0.5 * max(w, h):  # FOCAL_LENGTH in metres (TAGCAMS, AMICA): > 127 deg field
             fl *= 1000.0
         if get("BORESIGHT_SAMPLE") is not None and get("BORESIGHT_LINE") is not None:
             cx, cy = float(get("BORESIGHT_SAMPLE")) - 1.0, float(get("BORESIGHT_LINE")) - 1.0
@@ -297,8 +300,11 @@ def read_isis(path: str | Path, kernels: list[str | Path] | None = None, isd: st
         cam = Camera(ns, nl, cam.fx, cam.fy, cam.cx, cam.cy)
 
     transx, transy = pool.get(f"INS{code}_TRANSX"), pool.get(f"INS{code}_TRANSY")
+    notes = []
     if transx is None or transy is None:
-        raise MissionReadError(path, f"INS{code}_TRANSX", "missing keyword (pixel axes of the focal plane)", "missing-keyword")
+        # x along samples, y along lines (the ALE default for such kernels, e.g. Hayabusa2 ONC)
+        transx, transy = (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)
+        notes.append(f"no INS{code}_TRANSX/TRANSY: focal-plane x along samples, y along lines assumed")
     cam_from_inst, flipped = camera_axes_from_focal_plane(transx, transy)
 
     image = None
@@ -308,7 +314,6 @@ def read_isis(path: str | Path, kernels: list[str | Path] | None = None, isd: st
 
     tables = {str(t.get("Name")): t for t in _objects(label, "Table")}
     pose = sun = None
-    notes = []
     have = all(n in tables for n in ("InstrumentPointing", "InstrumentPosition", "BodyRotation"))
     if have and attached:
         cols = {n: read_isis_table(path, tables[n]) for n in tables if n in

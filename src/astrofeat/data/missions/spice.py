@@ -100,9 +100,9 @@ class BodyConstants:
         return rot_axis(3, w) @ rot_axis(1, 90.0 - dec) @ rot_axis(3, 90.0 + ra)
 
 
-# Values copied from the PCK text kernels shipped with the ISIS/ALE test products (see
-# src/astrofeat/resources/README.md): pck00009.tpc via the MSI ISIS label (Eros), bennu_v17.tpc via
-# the TAGCAMS cubes (Bennu), itokawa_gaskell_n3.tpc (Itokawa). Other bodies (67P, Ceres) need their .tpc text kernel.
+# Values copied (not read at run time) from the PCK text kernels behind the ISIS/ALE test products:
+# pck00009.tpc via the MSI ISIS label (Eros), bennu_v17.tpc via the TAGCAMS cubes (Bennu),
+# itokawa_gaskell_n3.tpc (Itokawa). Other bodies (67P, Ceres) need their .tpc text kernel.
 BODIES: dict[str, BodyConstants] = {
     "eros": BodyConstants("eros", 2000433, (11.35, 0, 0), (17.22, 0, 0), (326.07, 1639.38864745, 0), (17.0, 5.5, 5.5)),
     "bennu": BodyConstants("bennu", 2101955, (85.45864, 0, 0), (-60.36468, 0, 0), (150.48977, 2011.1430587319, 2.0e-6),

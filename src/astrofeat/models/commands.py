@@ -1,0 +1,78 @@
+"""``astrofeat info [--model NAME]``: the environment, or one network's size, cost and strides."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def bf16_support() -> str:
+    """How bfloat16 would run here: CUDA, native CPU instructions (AVX512-BF16 / AMX) or emulated."""
+    import torch
+
+    if torch.cuda.is_available() and torch.cuda.is_bf16_supported():
+        return f"yes (CUDA: {torch.cuda.get_device_name(0)})"
+    native = sorted(_cpu_flags() & {"avx512_bf16", "amx_bf16"})
+    if native:
+        return f"yes (CPU: {', '.join(native)})"
+    return "emulated on this CPU (bf16 autocast will be slow)"
+
+
+def environment_lines() -> list[str]:
+    import torch
+
+    import astrofeat
+    from astrofeat.models.registry import ARCHITECTURES
+
+    return [f"astrofeat {astrofeat.__version__}", f"torch {torch.__version__}",
+            f"threads: torch {torch.get_num_threads()} intra-op, {os.cpu_count()} CPUs, "
+            f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}",
+            f"CPU capability: {torch.backends.cpu.get_cpu_capability()}",
+            f"bf16: {bf16_support()}",
+            f"CUDA: {torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'not available'}",
+            f"networks (astrofeat info --model NAME): {', '.join(ARCHITECTURES)}"]
+
+
+def model_lines(name: str, size: int = 512) -> list[str]:
+    """Parameters, MACs at ``size`` x ``size``, strides and weight status of network ``name``."""
+    from dataclasses import asdict
+
+    from astrofeat.models.profile import count_macs, count_parameters
+    from astrofeat.models.registry import META_FILE, architecture, build, shipped_path
+
+    arch = architecture(name)
+    model = build(name)
+    shipped = shipped_path(name)
+    return [f"{name}: {arch.summary}",
+            f"config: {asdict(model.config)}",
+            f"parameters: {count_parameters(model):,}",
+            f"MACs at {size}x{size}: {count_macs(model, size, size) / 1e9:.2f} G",
+            f"output strides: des {model.stride} (D = {model.descriptor_dim}), det 1, qlt 1",
+            f"input: (B, 1, H, W), H and W multiples of {model.size_multiple}"
+            + (f" (internally padded to multiples of {model.native_multiple})"
+               if model.native_multiple > model.size_multiple else ""),
+            f"shipped weights: {shipped if (shipped / META_FILE).is_file() else 'none yet'}"]
+
+
+def info_cmd(model: str = typer.Option(None, "--model", "-m", help="a network name, e.g. lafe, hafe-r2d2"),
+             size: int = typer.Option(512, help="image side for the MAC count")) -> None:
+    """Print the package/torch versions, threads and bf16 support, or one network's parameters, MACs
+    and output strides."""
+    lines = model_lines(model, size) if model else environment_lines()
+    for line in lines:
+        typer.echo(line)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("info")(info_cmd)

@@ -1,0 +1,204 @@
+"""Every network meets the dense output contract (DESIGN.md); architecture details of each."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from astrofeat.config import ConfigError
+from astrofeat.models import ARCHITECTURES, build, make_config
+from astrofeat.models.blocks import SqueezeExcitation, softplus_score
+from astrofeat.models.profile import count_macs, count_parameters
+from astrofeat.models.r2d2 import ScoreHead
+from astrofeat.models.unet import UNet
+
+torch.set_num_threads(2)
+
+NAMES = sorted(ARCHITECTURES)
+SIZES = [(64, 72), (72, 80)]  # 72 = 9 * 8: an odd multiple of 8 (not of 16); 80 and 64: even
+
+
+@pytest.fixture(scope="module")
+def models() -> dict:
+    torch.manual_seed(0)
+    return {n: build(n).eval() for n in NAMES}
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("size", SIZES)
+def test_output_contract(models: dict, name: str, size: tuple[int, int]) -> None:
+    model = models[name]
+    h, w = size
+    s = model.stride
+    x = torch.rand(2, 1, h, w, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        out = model(x)
+        again = model(x)
+        alone = model(x[1:])
+    assert set(out) == {"des", "det", "qlt"}
+    assert out["des"].shape == (2, model.descriptor_dim, h // s, w // s)
+    assert out["det"].shape == out["qlt"].shape == (2, 1, h, w)
+    for k in ("det", "qlt"):
+        assert torch.isfinite(out[k]).all() and out[k].min() >= 0 and out[k].max() <= 1
+    torch.testing.assert_close(out["des"].norm(dim=1), torch.ones(2, h // s, w // s), rtol=0, atol=1e-5)
+    for k in out:  # deterministic, and no image influences another in the batch
+        assert torch.equal(out[k], again[k])
+        torch.testing.assert_close(out[k][1:], alone[k], rtol=0, atol=1e-5)
+    if name in ("hafe-disk", "lafe", "lafe-sm", "lafe-mn2", "lafe-mn3", "lafe-en0"):
+        assert torch.equal(out["qlt"], torch.ones_like(out["qlt"]))  # no reliability head
+    else:
+        assert not torch.equal(out["qlt"], torch.ones_like(out["qlt"]))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_bad_sizes_raise(models: dict, name: str) -> None:
+    model = models[name]
+    for shape in [(1, 1, 60, 64), (1, 1, 64, 68), (1, 1, 7, 8)]:
+        with pytest.raises(ValueError, match="multiples of 8"):
+            model(torch.rand(*shape))
+    with pytest.raises(ValueError, match=r"grayscale batch \(B, 1, H, W\)"):
+        model(torch.rand(1, 3, 64, 64))
+    with pytest.raises(ValueError, match="grayscale batch"):
+        model(torch.rand(64, 64))
+
+
+@pytest.mark.parametrize("name", ["hafe-r2d2", "hafe-disk", "r2d2-vgg", "lafe"])
+def test_raw_outputs_for_losses(models: dict, name: str) -> None:
+    model = models[name]
+    x = torch.rand(1, 1, 64, 80)
+    with torch.no_grad():
+        out, raw = model(x), model(x, raw=True)
+    torch.testing.assert_close(F.normalize(raw["des_raw"], dim=1), out["des"])
+    torch.testing.assert_close(softplus_score(raw["det_logits"]), out["det"])
+    assert ("qlt_logits" in raw) == name.startswith(("hafe-r2d2", "r2d2"))
+    if "qlt_logits" in raw:
+        torch.testing.assert_close(softplus_score(raw["qlt_logits"]), out["qlt"])
+
+
+def test_declared_strides(models: dict) -> None:
+    for name, model in models.items():
+        assert model.stride == (8 if name.startswith("lafe") else 1)
+        assert model.size_multiple == 8 and model.descriptor_dim == 128 and model.arch_name == name
+    assert models["hafe-r2d2"].native_multiple == 16 and models["lafe"].native_multiple == 8
+
+
+def test_unet_is_disks() -> None:
+    # DISK's U-Net on RGB with the 129-channel last layer: 9 convs 5x5 (widths 3-16-32-64-64-64, up
+    # 64+64 -> 64, 64+64 -> 64, 64+32 -> 64, 64+16 -> 129) + per-channel PReLU before all but the first
+    unet = UNet(in_channels=3, out_channels=129)
+    assert count_parameters(unet) == 1_092_369
+    assert sum(isinstance(m, torch.nn.InstanceNorm2d) for m in unet.modules()) == 8
+    assert sum(isinstance(m, torch.nn.PReLU) for m in unet.modules()) == 8
+    assert all(m.kernel_size == (5, 5) for m in unet.modules() if isinstance(m, torch.nn.Conv2d))
+    with pytest.raises(ValueError, match="len\\(up\\)"):
+        UNet(down=[16, 32, 64], up=[64, 64])
+
+
+def test_unet_pads_by_edge_replication_and_crops_back() -> None:
+    torch.manual_seed(0)
+    unet = UNet(out_channels=4).eval()
+    x = torch.rand(1, 1, 72, 80)
+    with torch.no_grad():
+        y = unet(x)
+        # the same image edge-padded to 80x80 by hand gives the same crop: padding is replicate + crop
+        y_pad = unet(F.pad(x, (0, 0, 0, 8), mode="replicate"))
+    assert y.shape == (1, 4, 72, 80)
+    torch.testing.assert_close(y, y_pad[:, :, :72], rtol=0, atol=1e-5)
+
+
+def test_r2d2_heads_fed_squared_descriptors(models: dict) -> None:
+    model = models["hafe-r2d2"]
+    x = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        d = model.descriptor(model.unet(x))
+        rep = softplus_score(model.repeatability.conv(d * d))
+        assert model.descriptor.kernel_size == (1, 1)
+        torch.testing.assert_close(rep, model(x)["det"])
+
+
+def test_r2d2_vgg_original_layout(models: dict) -> None:
+    # the original R2D2 (RGB input, 1-channel repeatability, 2-channel reliability): 3x3 convs
+    # 3-32-32-64-64-128-128 and three 2x2 convs 128-128-128-128, each with bias; BN without affine
+    orig = models["r2d2-orig"]
+    assert count_parameters(orig) == 484_387
+    convs = [m for m in orig.layers.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [c.dilation[0] for c in convs] == [1, 1, 1, 2, 2, 4, 4, 8, 16]
+    assert [c.kernel_size[0] for c in convs] == [3] * 6 + [2] * 3
+    assert all(c.stride == (1, 1) for c in convs)  # full resolution throughout
+    assert count_parameters(models["r2d2-vgg"]) == 484_387 - 2 * 32 * 9 - 129  # gray input, 1-channel heads
+
+
+def test_two_channel_head_is_softmax() -> None:
+    head = ScoreHead(8, channels=2)
+    x = torch.rand(2, 8, 4, 4)
+    _, score = head(x)
+    torch.testing.assert_close(score, torch.softmax(head.conv(x), dim=1)[:, 1:2])
+
+
+def test_disk_splits_last_layer(models: dict) -> None:
+    model = models["hafe-disk"]
+    assert model.unet.out_channels == 129
+    x = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        y = model.unet(x)
+        out = model(x)
+    torch.testing.assert_close(out["des"], F.normalize(y[:, :128], dim=1))
+    torch.testing.assert_close(out["det"], softplus_score(y[:, 128:]))
+
+
+def test_lafe_heads(models: dict) -> None:
+    lafe, sm = models["lafe"], models["lafe-sm"]
+    assert lafe.config.backbone == "mn3" and not lafe.config.desc_se
+    assert sm.config.backbone == "mn2" and not sm.config.desc_se
+    assert lafe.detector.out_channels == 64 and lafe.detector.kernel_size == (1, 1)  # 8x8 cell, no dustbin
+    girb = lafe.descriptor[0]
+    assert girb.cfg.out_channels == 128 and girb.cfg.expanded_channels == 6 * 72
+    assert isinstance(girb.se, torch.nn.Identity)
+    se = build("lafe", overrides=["desc_se=true"])
+    assert isinstance(se.descriptor[0].se, SqueezeExcitation)
+    assert build("lafe-sm").backbone.out_channels == 64 and build("lafe-en0").backbone.out_channels == 72
+
+
+def test_lafe_never_upsamples_descriptors(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = build("lafe").eval()
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("LAFE interpolated a map")
+
+    monkeypatch.setattr(F, "interpolate", forbidden)
+    monkeypatch.setattr(torch.nn.Upsample, "forward", forbidden)
+    with torch.no_grad():
+        out = model(torch.rand(1, 1, 512, 512))
+    assert out["des"].shape == (1, 128, 64, 64) and out["det"].shape == (1, 1, 512, 512)
+
+
+def test_pixel_shuffle_cell_layout() -> None:
+    model = build("lafe").eval()
+    x = torch.rand(1, 1, 16, 16)
+    with torch.no_grad():
+        cells = softplus_score(model.detector(model.backbone(x)))  # (1, 64, 2, 2): one 8x8 cell each
+        det = model(x)["det"]
+    # channel c of cell (i, j) scores pixel (8 i + c // 8, 8 j + c % 8)
+    torch.testing.assert_close(det[0, 0, 8 + 3, 5], cells[0, 3 * 8 + 5, 1, 0])
+    torch.testing.assert_close(det[0, 0, 7, 15], cells[0, 63, 0, 1])
+
+
+def test_registry_configs() -> None:
+    with pytest.raises(ConfigError):
+        build("lafe", {"desc_sse": True})
+    with pytest.raises(ConfigError):
+        build("hafe-disk", overrides=["kernel=3"])
+    with pytest.raises(ValueError, match="unknown network"):
+        build("superpoint")
+    with pytest.raises(ValueError, match="backbone"):
+        build("lafe", {"backbone": "mn4"})
+    assert make_config("lafe-en0", {"desc_se": True}).backbone == "en0"
+    assert build("hafe-r2d2", {"down": [8, 16, 16, 16, 16], "up": [16, 16, 16]}).unet.down[0][2].in_channels == 8
+
+
+def test_macs_counted() -> None:
+    # a single 3x3 conv 1 -> 8 on 16x16: 16 * 16 * 8 * 9 MACs; the Linear 8 -> 2: 16
+    net = torch.nn.Sequential(torch.nn.Conv2d(1, 8, 3, padding=1), torch.nn.AdaptiveAvgPool2d(1),
+                              torch.nn.Flatten(), torch.nn.Linear(8, 2))
+    assert count_macs(net, 16, 16) == 16 * 16 * 8 * 9 + 16
+    assert 0.5e9 < count_macs(build("lafe")) < 2e9

@@ -1,0 +1,330 @@
+"""Training machinery: data streams and worker seeds, every model trains, exact resume, the non-finite
+guard, strict configs, the CLI. Runs on a tiny homography-pair dataset with exact flows."""
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from torch.utils.data import DataLoader, Dataset
+
+from astrofeat.config import ConfigError
+from astrofeat.data.augment import AugmentConfig, homography_flow, random_homography, warp_image
+from astrofeat.data.format import DatasetInfo, DatasetWriter, ImageRecord, PairRecord
+from astrofeat.data.torch_datasets import (PairTrainingSet, PairValidationSet, SingleImageSet, StreamSampler,
+                                           collate, image_splits, worker_init_fn)
+from astrofeat.geometry import Camera
+from astrofeat.train.config import load_train_config
+from astrofeat.train.loop import Trainer, config_differences, cpu_has_bf16_matmul, use_bf16
+
+SIZE = 112
+
+
+def texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """Multi-octave value noise in [0, 1]: enough structure for features to be found."""
+    img = np.zeros((h, w), np.float32)
+    for s in (2, 4, 8, 16):
+        small = rng.random((h // s + 2, w // s + 2)).astype(np.float32)
+        img += cv2.resize(small, (w + 2 * s, h + 2 * s), interpolation=cv2.INTER_CUBIC)[s:s + h, s:s + w] * s
+    return (img - img.min()) / (img.max() - img.min())
+
+
+def write_tiny_dataset(root: Path, n_pairs: int = 6, n_val: int = 2, n_unpaired: int = 2, seed: int = 0) -> Path:
+    """Pairs of a textured image and its warp by a random homography (exact flows), plus unpaired images."""
+    rng = np.random.default_rng(seed)
+    wr = DatasetWriter(root)
+    cam = Camera(SIZE, SIZE, SIZE, SIZE, (SIZE - 1) / 2, (SIZE - 1) / 2)
+    images, pairs = [], []
+
+    def add(image_id, img):
+        wr.write_image(image_id, np.round(img * 255).astype(np.uint8))
+        images.append(ImageRecord.make(image_id, cam, None, None, body="texture"))
+
+    for k in range(n_pairs):
+        img = texture(rng, SIZE, SIZE)
+        H = random_homography(rng, SIZE, SIZE, 15.0, 0.3)
+        flow = homography_flow(H, (SIZE, SIZE), (SIZE, SIZE))
+        a, b = f"p{k}a", f"p{k}b"
+        add(a, img)
+        add(b, warp_image(img, H, (SIZE, SIZE)))
+        rel = wr.write_flow(a, b, flow)
+        pairs.append(PairRecord(a, b, 10.0, math.nan, math.nan, 0.0, int(np.isfinite(flow).all(2).sum()), rel,
+                                "val" if k < n_val else "train"))
+    for k in range(n_unpaired):
+        add(f"u{k}", texture(rng, SIZE, SIZE))
+    wr.finish(DatasetInfo("tiny", "tests/test_train.py", seed), images, pairs)
+    return root
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    return write_tiny_dataset(tmp_path_factory.mktemp("tiny") / "ds")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Two cores shared by several test processes: one torch thread is fastest and deterministic."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+AUG = {"min_edge": 72, "max_edge": 112}
+
+
+def overrides(tiny: Path, steps: int = 20, **extra) -> list[str]:
+    o = {"data.datasets": f"[{tiny}]", "data.crop": 64, "data.workers": 0, "data.val_max": 2,
+         "data.augment.min_edge": AUG["min_edge"], "data.augment.max_edge": AUG["max_edge"],
+         "train.steps": steps, "train.batch": 2, "train.val_every": steps, "train.checkpoint_every": 5,
+         "train.log_every": 1, "runtime.progress": "false", "runtime.bf16": "off"}
+    o.update(extra)
+    return [f"{k}={v}" for k, v in o.items()]
+
+
+def small_loss(name: str) -> dict:
+    """Loss settings scaled to 64 px crops."""
+    return {"r2d2": {"loss.config.n_rep": 8, "loss.config.r_neg": 6, "loss.config.kappa_warmup_steps": 10},
+            "disk": {}, "distill": {}}[name]
+
+
+#: a narrow HAFE-R2D2 for the tests of the machinery (the real widths train in the every-model test)
+NARROW = {"model.config.down": "[8,8,8,8,8]", "model.config.up": "[8,8,8]", "model.config.unet_out": 16,
+          "model.config.descriptor_dim": 16}
+
+
+def config(tiny: Path, model: str, loss: str, steps: int = 20, teacher: str = "", narrow: bool = False, **extra):
+    o = {"model.name": model, "loss.name": loss, **small_loss(loss), **(NARROW if narrow else {}), **extra}
+    if teacher:
+        o["distill.teacher"] = teacher
+    return load_train_config(None, overrides(tiny, steps, **o))
+
+
+@pytest.fixture(scope="module")
+def teacher(tmp_path_factory) -> str:
+    """An untrained, narrow HAFE-R2D2 checkpoint (128-d descriptors like the student's): distillation
+    mechanics need a frozen teacher, not a good one."""
+    from astrofeat.models.registry import build, save_checkpoint
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("teacher") / "hafe-r2d2"
+    narrow = {"down": [8, 8, 8, 8, 8], "up": [8, 8, 8], "unet_out": 16, "descriptor_dim": 128}
+    save_checkpoint(build("hafe-r2d2", narrow), path, {"notes": "untrained, for tests"})
+    return str(path)
+
+
+# ------------------------------------------------------------------ data streams
+
+
+def test_stream_is_a_function_of_seed_and_sample_number(tiny):
+    aug = AugmentConfig(**AUG)
+    a = PairTrainingSet(tiny, "train", aug, 64, seed=3)
+    b = PairTrainingSet(tiny, "train", aug, 64, seed=3)
+    assert len(a) == 4 + 2  # 4 train pairs + 2 unpaired images as H_rnd pairs
+    for n in (0, 5, 17):  # 17: a later epoch
+        x, y = a[n], b[n]
+        assert torch.equal(x["image1"], y["image1"]) and torch.equal(x["aflow"].nan_to_num(-1), y["aflow"].nan_to_num(-1))
+    assert not torch.equal(a[0]["image1"], a[1]["image1"])
+    # epoch e visits every source once, in a permutation of its own
+    firsts = [a._stream(n) for n in range(len(a))]
+    seconds = [a._stream(n) for n in range(len(a), 2 * len(a))]
+    assert sorted(firsts) == sorted(seconds) == list(range(len(a))) and firsts != seconds
+    assert not torch.equal(PairTrainingSet(tiny, "train", aug, 64, seed=4)[0]["image1"], a[0]["image1"])
+
+
+def test_loader_batches_do_not_depend_on_workers(tiny):
+    ds = PairTrainingSet(tiny, "train", AugmentConfig(**AUG), 64, seed=0)
+
+    def batches(workers):
+        dl = DataLoader(ds, batch_sampler=StreamSampler(2, 6, start_step=2), num_workers=workers, collate_fn=collate,
+                        worker_init_fn=worker_init_fn, generator=torch.Generator().manual_seed(0))
+        return [b["image1"] for b in dl]
+
+    one, two = batches(0), batches(2)
+    assert len(one) == 4 and all(torch.equal(x, y) for x, y in zip(one, two))
+
+
+class _GlobalRandom(Dataset):
+    def __len__(self):
+        return 8
+
+    def __getitem__(self, i):
+        info = torch.utils.data.get_worker_info()
+        return torch.tensor([float(np.random.randint(1 << 30)), float(info.id)])
+
+
+def test_worker_seeds_differ():
+    dl = DataLoader(_GlobalRandom(), batch_size=1, num_workers=2, worker_init_fn=worker_init_fn,
+                    generator=torch.Generator().manual_seed(0))
+    rows = torch.cat(list(dl))
+    first = {int(w): v for v, w in rows.tolist()[::-1]}  # each worker's first draw
+    assert len(first) == 2 and first[0] != first[1]
+
+
+def test_stream_sampler_ranks_are_disjoint():
+    r0 = [n for b in StreamSampler(4, 3, rank=0, world_size=2) for n in b]
+    r1 = [n for b in StreamSampler(4, 3, rank=1, world_size=2) for n in b]
+    assert not set(r0) & set(r1) and sorted(r0 + r1) == list(range(24))
+    assert list(StreamSampler(2, 5, start_step=3)) == [[6, 7], [8, 9]]
+
+
+def test_validation_and_single_image_sets(tiny):
+    val = PairValidationSet(tiny, "val", AugmentConfig(**AUG), 64)
+    assert len(val) == 2 and torch.isfinite(val[0]["aflow"]).all(-1).float().mean() > 0.5
+    splits = image_splits(PairValidationSet(tiny, "val").datasets[0])
+    assert splits["p0a"] == "val" and splits["u0"] == "train" and splits["p3b"] == "train"
+    single = SingleImageSet(tiny, "train", AugmentConfig(**AUG, student_gain=1.3), 64, seed=0)
+    assert len(single) == 8 + 2
+    item = single[3]
+    assert item["teacher"].shape == item["student"].shape == (1, 64, 64)
+    v = SingleImageSet(tiny, "val", AugmentConfig(**AUG), 64, train=False)
+    assert len(v) == 4 and torch.equal(v[0]["teacher"], v[0]["student"])
+
+
+# ------------------------------------------------------------------ training
+
+
+MODELS = [("hafe-r2d2", "r2d2"), ("hafe-disk", "disk"), ("r2d2-vgg", "r2d2"), ("lafe", "distill"),
+          ("lafe-sm", "distill")]
+
+
+@pytest.mark.parametrize("model,loss", MODELS)
+def test_twenty_steps_of_every_model(tiny, teacher, tmp_path, model, loss):
+    import astrofeat
+
+    cfg = config(tiny, model, loss, teacher=teacher if loss == "distill" else "", **{"train.checkpoint_every": 10})
+    before = {k: v.clone() for k, v in Trainer(cfg, tmp_path / "init").model.state_dict().items()}
+    summary = Trainer(cfg, tmp_path / "run").fit()
+    assert summary["step"] == 20 and summary["skipped"] == 0
+    rows = list(csv.DictReader(open(tmp_path / "run" / "train.csv")))
+    assert len(rows) == 20 and all(math.isfinite(float(r["loss"])) for r in rows)
+    val = list(csv.DictReader(open(tmp_path / "run" / "val.csv")))
+    assert len(val) == 1 and 0.0 <= float(val[0]["m_score"]) <= 1.0
+    if loss == "distill":
+        assert math.isfinite(float(val[0]["neg_val_loss"]))
+    trained = astrofeat.load(str(tmp_path / "run" / "last"))
+    assert trained.checkpoint_meta["steps"] == 20
+    assert trained.checkpoint_meta["training"]["config"]["model"]["name"] == model
+    changed = [k for k, v in trained.state_dict().items() if v.is_floating_point() and not torch.equal(v, before[k])]
+    assert changed, "training changed no weight"
+    assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "best" / "model.json").is_file()
+
+
+class _Killed(Exception):
+    pass
+
+
+@pytest.mark.parametrize("model,loss", [("hafe-r2d2", "r2d2"), ("lafe", "distill")])
+def test_resuming_a_killed_run_gives_the_same_weights(tiny, teacher, tmp_path, model, loss):
+    kw = {"teacher": teacher} if loss == "distill" else {"narrow": True}
+    kw["train.checkpoint_every"] = 10
+    Trainer(config(tiny, model, loss, **kw), tmp_path / "straight").fit()
+
+    def kill(step, terms):
+        if step == 12:  # two steps after the checkpoint at 10: they are lost
+            raise _Killed
+
+    with pytest.raises(_Killed):
+        Trainer(config(tiny, model, loss, **kw), tmp_path / "killed", on_step=kill).fit()
+    resumed = Trainer(config(tiny, model, loss, **kw), tmp_path / "killed", resume=True)
+    assert resumed.step == 10
+    resumed.fit()
+    a = load_file(tmp_path / "straight" / "last" / "model.safetensors")
+    b = load_file(tmp_path / "killed" / "last" / "model.safetensors")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6)
+    steps = [int(r["step"]) for r in csv.DictReader(open(tmp_path / "killed" / "train.csv"))]
+    assert steps == list(range(1, 21)), "the lost steps' log rows are replaced"
+    sa = load_file(tmp_path / "straight" / "last" / "trainer_state.safetensors")
+    sb = load_file(tmp_path / "killed" / "last" / "trainer_state.safetensors")
+    for k in sa:
+        torch.testing.assert_close(sa[k], sb[k], rtol=0, atol=1e-6)
+
+
+def test_non_finite_guard_skips_and_logs(tiny, tmp_path):
+    cfg = config(tiny, "hafe-r2d2", "r2d2", steps=6, narrow=True, **{"train.max_nonfinite": 3})
+    trainer = Trainer(cfg, tmp_path / "run")
+    forward = trainer._forward_loss
+    snapshots = {}
+
+    def poisoned(batch):
+        total, terms = forward(batch)
+        snapshots[trainer.step] = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+        if trainer.step in (2, 3):
+            return total * float("nan"), terms
+        return total, terms
+
+    trainer._forward_loss = poisoned
+    summary = trainer.fit()
+    assert summary["skipped"] == 2 and summary["step"] == 6
+    for k, v in snapshots[2].items():  # the two poisoned steps left the weights alone
+        assert torch.equal(v, snapshots[4][k])
+    assert any(not torch.equal(v, snapshots[5][k]) for k, v in snapshots[4].items())
+    events = list(csv.DictReader(open(tmp_path / "run" / "events.csv")))
+    assert [int(e["step"]) for e in events] == [3, 4]
+
+    trainer = Trainer(cfg, tmp_path / "run2")
+    forward2 = trainer._forward_loss
+    trainer._forward_loss = lambda batch: (lambda t: (t[0] * float("inf"), t[1]))(forward2(batch))
+    with pytest.raises(RuntimeError, match="3 consecutive non-finite"):
+        trainer.fit()
+
+
+def test_configs_are_strict(tiny, tmp_path):
+    with pytest.raises(ConfigError, match="bogus"):
+        load_train_config(None, overrides(tiny, **{"train.bogus": 1}))
+    with pytest.raises(ConfigError, match="alphaa"):
+        load_train_config(None, overrides(tiny, **{"loss.config.alphaa": 0.2}))
+    with pytest.raises(ConfigError, match="descriptor_dimm"):
+        load_train_config(None, overrides(tiny, **{"model.config.descriptor_dimm": 64}))
+    cfg = load_train_config(None, overrides(tiny, **NARROW, **{"loss.config.alpha": 0.3}))
+    assert cfg.loss.config["alpha"] == 0.3 and cfg.loss.config["r_neg"] == 19  # defaults filled in
+    Trainer(cfg, tmp_path / "run").fit(until=2)
+    changed = load_train_config(None, overrides(tiny, **NARROW, **{"loss.config.alpha": 0.4, "train.steps": 30}))
+    with pytest.raises(ValueError, match="loss.config.alpha"):
+        Trainer(changed, tmp_path / "run", resume=True)
+    assert config_differences({"a": {"b": 1, "c": 2}}, {"a": {"b": 1, "c": 3}}) == ["a.c"]
+
+
+@pytest.mark.parametrize("name", ["hafe_r2d2", "hafe_disk", "r2d2_vgg", "lafe", "lafe_sm"])
+def test_shipped_configs_load(name):
+    cfg = load_train_config(Path(__file__).resolve().parents[1] / "configs" / f"{name}.yaml")
+    cfg.check()
+    assert cfg.train.lr == 1e-3
+    for body in ("eros", "67p", "churyumov"):
+        assert body not in str(cfg.data).lower()
+
+
+def test_bf16_and_channels_last_run(tiny, tmp_path):
+    assert use_bf16("off", torch.device("cpu")) is False and use_bf16("on", torch.device("cpu")) is True
+    assert use_bf16("auto", torch.device("cpu")) == cpu_has_bf16_matmul()
+    cfg = config(tiny, "hafe-r2d2", "r2d2", steps=2, narrow=True,
+                 **{"runtime.bf16": "on", "runtime.channels_last": "true"})
+    summary = Trainer(cfg, tmp_path / "run").fit()
+    assert summary["skipped"] == 0
+
+
+def test_cli_train_and_resume(tiny, tmp_path):
+    from typer.testing import CliRunner
+
+    from astrofeat.cli import app
+
+    out = tmp_path / "run"
+    args = overrides(tiny, steps=4, **small_loss("r2d2"), **NARROW, **{"train.checkpoint_every": 2})
+    cfg_file = tmp_path / "cfg.yaml"
+    cfg_file.write_text("name: cli\n")
+    runner = CliRunner()
+    r = runner.invoke(app, ["train", str(cfg_file), *args, "--out", str(out), "--stop-after", "2"])
+    assert r.exit_code == 0, r.output
+    assert "step 2/4" in r.output
+    r = runner.invoke(app, ["train", str(cfg_file), *args, "--out", str(out)])
+    assert r.exit_code != 0 and "--resume" in r.output
+    r = runner.invoke(app, ["train", "--resume", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "step 4/4" in r.output
