@@ -23,7 +23,7 @@ def test_rootsift_is_the_square_root_of_l1_normalised_sift(moon):
     assert (r.descriptors >= 0).all()
     l1 = s.descriptors / s.descriptors.sum(axis=1, keepdims=True)
     np.testing.assert_allclose(r.descriptors, np.sqrt(l1), atol=1e-5)
-    assert r.extra["metric"] == "l2" and r.config()["nOctaveLayers"] == 4
+    assert r.extra["metric"] == "l2" and RootSIFT().config()["nOctaveLayers"] == 4
 
 
 def test_budget_and_scales(moon):

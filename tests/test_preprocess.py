@@ -132,8 +132,12 @@ def test_target_size_filter():
 
 
 def test_rejection_reason_runs_the_filters_in_order():
-    good = stretch_to_uint8(_sphere(512, 150) + np.random.default_rng(3).uniform(0, 2, (512, 512)))
+    rng = np.random.default_rng(3)
+    texture = rng.uniform(0.5, 1.5, (512, 512))  # albedo and relief: highlights differ
+    good = stretch_to_uint8(_sphere(512, 150) * texture + rng.uniform(0, 2, (512, 512)))  # sky noise
     assert rejection_reason(good, dataset="eros") is None
+    # a noiseless black sky has completely black rows once stretched
+    assert "black" in rejection_reason(stretch_to_uint8(_sphere(512, 150) * texture))
     # a flat disc has no highlights: its top percentiles coincide, which sec. IV-A calls saturated
     flat = stretch_to_uint8(_disc(512, 150) + np.random.default_rng(3).uniform(0, 2, (512, 512)))
     assert "saturated" in rejection_reason(flat, dataset="eros")
@@ -141,4 +145,6 @@ def test_rejection_reason_runs_the_filters_in_order():
     raw = _disc(512, 150) + 1.0
     raw[:20] = 0
     assert "black" in rejection_reason(good, raw=raw)
-    assert "too small" in rejection_reason(stretch_to_uint8(_disc(512, 30) + 1e-3 * np.arange(512)), dataset="bennu")
+    small = stretch_to_uint8(_sphere(512, 30) * texture + rng.uniform(0, 2, (512, 512)))
+    assert rejection_reason(small) is None  # only the target-size test (given a radius) rejects it
+    assert "too small" in rejection_reason(small, dataset="bennu")

@@ -6,7 +6,6 @@ import csv
 import math
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import torch
@@ -14,51 +13,22 @@ from safetensors.torch import load_file
 from torch.utils.data import DataLoader, Dataset
 
 from astrofeat.config import ConfigError
-from astrofeat.data.augment import AugmentConfig, homography_flow, random_homography, warp_image
-from astrofeat.data.format import DatasetInfo, DatasetWriter, ImageRecord, PairRecord
+from astrofeat.data.augment import AugmentConfig
+from astrofeat.data.homography_pairs import value_noise, write_homography_pairs
 from astrofeat.data.torch_datasets import (PairTrainingSet, PairValidationSet, SingleImageSet, StreamSampler,
                                            collate, image_splits, worker_init_fn)
-from astrofeat.geometry import Camera
 from astrofeat.train.config import load_train_config
-from astrofeat.train.loop import Trainer, config_differences, cpu_has_bf16_matmul, use_bf16
+from astrofeat.train.loop import Trainer, config_differences
+from astrofeat.train.runtime import cpu_has_bf16_matmul, use_bf16
 
 SIZE = 112
 
 
-def texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    """Multi-octave value noise in [0, 1]: enough structure for features to be found."""
-    img = np.zeros((h, w), np.float32)
-    for s in (2, 4, 8, 16):
-        small = rng.random((h // s + 2, w // s + 2)).astype(np.float32)
-        img += cv2.resize(small, (w + 2 * s, h + 2 * s), interpolation=cv2.INTER_CUBIC)[s:s + h, s:s + w] * s
-    return (img - img.min()) / (img.max() - img.min())
-
-
-def write_tiny_dataset(root: Path, n_pairs: int = 6, n_val: int = 2, n_unpaired: int = 2, seed: int = 0) -> Path:
-    """Pairs of a textured image and its warp by a random homography (exact flows), plus unpaired images."""
+def write_tiny_dataset(root: Path, seed: int = 0) -> Path:
+    """Six homography pairs (two in val) of procedural textures with exact flows, two unpaired images."""
     rng = np.random.default_rng(seed)
-    wr = DatasetWriter(root)
-    cam = Camera(SIZE, SIZE, SIZE, SIZE, (SIZE - 1) / 2, (SIZE - 1) / 2)
-    images, pairs = [], []
-
-    def add(image_id, img):
-        wr.write_image(image_id, np.round(img * 255).astype(np.uint8))
-        images.append(ImageRecord.make(image_id, cam, None, None, body="texture"))
-
-    for k in range(n_pairs):
-        img = texture(rng, SIZE, SIZE)
-        H = random_homography(rng, SIZE, SIZE, 15.0, 0.3)
-        flow = homography_flow(H, (SIZE, SIZE), (SIZE, SIZE))
-        a, b = f"p{k}a", f"p{k}b"
-        add(a, img)
-        add(b, warp_image(img, H, (SIZE, SIZE)))
-        rel = wr.write_flow(a, b, flow)
-        pairs.append(PairRecord(a, b, 10.0, math.nan, math.nan, 0.0, int(np.isfinite(flow).all(2).sum()), rel,
-                                "val" if k < n_val else "train"))
-    for k in range(n_unpaired):
-        add(f"u{k}", texture(rng, SIZE, SIZE))
-    wr.finish(DatasetInfo("tiny", "tests/test_train.py", seed), images, pairs)
-    return root
+    return write_homography_pairs(root, [value_noise(rng, SIZE, SIZE) for _ in range(6)], seed=seed, val_pairs=2,
+                                  unpaired=[value_noise(rng, SIZE, SIZE) for _ in range(2)], name="tiny")
 
 
 @pytest.fixture(scope="module")
@@ -177,7 +147,7 @@ def test_validation_and_single_image_sets(tiny):
     val = PairValidationSet(tiny, "val", AugmentConfig(**AUG), 64)
     assert len(val) == 2 and torch.isfinite(val[0]["aflow"]).all(-1).float().mean() > 0.5
     splits = image_splits(PairValidationSet(tiny, "val").datasets[0])
-    assert splits["p0a"] == "val" and splits["u0"] == "train" and splits["p3b"] == "train"
+    assert splits["h00000a"] == "val" and splits["u00000"] == "train" and splits["h00003b"] == "train"
     single = SingleImageSet(tiny, "train", AugmentConfig(**AUG, student_gain=1.3), 64, seed=0)
     assert len(single) == 8 + 2
     item = single[3]

@@ -76,7 +76,7 @@ def surface_clusters(xyz: np.ndarray, valid: np.ndarray, n_clusters: int = 4, n_
     if len(pts) > n_points:
         pts = pts[rng.choice(len(pts), n_points, replace=False)]
     k = min(n_clusters, len(np.unique(pts, axis=0)))
-    km = KMeans(n_clusters=k, n_init=3, random_state=seed).fit(pts)
+    km = KMeans(n_clusters=k, n_init=1, random_state=seed).fit(pts)
     return km.cluster_centers_
 
 

@@ -87,7 +87,8 @@ def black_rows_reason(image: np.ndarray, max_fraction: float = 0.01, black_level
         black = np.all(~(v > black_level), axis=1)  # NaN counts as black
     frac = float(black.mean())
     if frac > max_fraction:
-        return f"{int(black.sum())} of {len(black)} rows completely black ({100 * frac:.1f} % > {100 * max_fraction:g} %)"
+        return (f"{int(black.sum())} of {len(black)} rows completely black "
+                f"({100 * frac:.1f} % > {100 * max_fraction:g} %)")
     return None
 
 
@@ -133,7 +134,8 @@ def target_size_reason(image_u8: np.ndarray, radius: float | None = None, datase
     p_fg = foreground_percentile(w, h, radius)
     v_bg, v_fg = np.percentile(v[np.isfinite(v)], [p_bg, p_fg])
     if v_fg - v_bg < min_gap:
-        return f"target too small: v_fg(p{p_fg:.2f}) - v_bg(p{p_bg:g}) = {v_fg - v_bg:.1f} DN < {min_gap:g} DN (r = {radius:g} px)"
+        return (f"target too small: v_fg(p{p_fg:.2f}) - v_bg(p{p_bg:g}) = {v_fg - v_bg:.1f} DN "
+                f"< {min_gap:g} DN (r = {radius:g} px)")
     return None
 
 

@@ -20,6 +20,7 @@ import io
 import json
 import math
 import sys
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -58,6 +59,7 @@ class EvalResult:
     config_json: Path
     report: Path | None = None
     plots: list[Path] = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)  # wall time of each stage: features, scoring, report
 
 
 def open_dataset(path: str | Path, work: Path) -> PairDataset:
@@ -146,9 +148,12 @@ def evaluate(dataset: str | Path, methods: list, out: str | Path, cfg: EvalConfi
     image_ids = sorted({i for p in pairs for i in (p.image1, p.image2)})
     feature_dir = out / "features" / slug(ds.name)
     image_errors: dict[str, dict[str, str]] = {}
+    t0 = time.perf_counter()
     for name, ex in zip(names, extractors):
         image_errors[name] = extract_features(ds, image_ids, ex, feature_dir / f"{slug(name)}.h5", cfg)
 
+    seconds = {"features": time.perf_counter() - t0}
+    t0 = time.perf_counter()
     listed = ds.info.extra.get("subsets", {}) if isinstance(ds.info.extra, dict) else {}
     rule = subset_rule(pairs, cfg.subsets, listed)
     rows: list[dict] = []
@@ -168,7 +173,7 @@ def evaluate(dataset: str | Path, methods: list, out: str | Path, cfg: EvalConfi
             gt, geometry, K2, label_R = None, None, None, None
             if pair_error is None and cfg.pose.enabled:
                 gt, geometry, K2, label_R, status = _ground_truth(ds, p, flow, cfg)
-                if status == "no_geometry":
+                if status in ("no_geometry", "no_camera"):
                     no_geometry.append(p.name)
                 elif status == "no_ground_truth":
                     no_gt.append(p.name)
@@ -192,8 +197,8 @@ def evaluate(dataset: str | Path, methods: list, out: str | Path, cfg: EvalConfi
         for f in files.values():
             f.close()
     if no_geometry:
-        messages.append(f"pose skipped for {len(no_geometry)} pair(s) whose image 1 has no geometry "
-                        f"(first: {no_geometry[0]})")
+        messages.append(f"pose skipped for {len(no_geometry)} pair(s) whose image 1 has no geometry or image 2 "
+                        f"no intrinsics (first: {no_geometry[0]})")
     if no_gt:
         messages.append(f"pose skipped for {len(no_gt)} pair(s): no ground-truth pose from their correspondences "
                         f"(first: {no_gt[0]})")
@@ -209,11 +214,15 @@ def evaluate(dataset: str | Path, methods: list, out: str | Path, cfg: EvalConfi
     md = summary_markdown(ds.name, summary, rule, messages)
     summary_path = atomic_write_text(out / "summary.md", md)
     config_path = write_config(out / "config.json", ds, pairs, extractors, names, cfg, rule)
-    result = EvalResult(out, ds.name, names, rows, summary, messages, csv_path, summary_path, config_path)
+    seconds["scoring"] = time.perf_counter() - t0
+    result = EvalResult(out, ds.name, names, rows, summary, messages, csv_path, summary_path, config_path,
+                        seconds=seconds)
     if cfg.plots or cfg.report:
         from astrofeat.eval.report import write_report
 
+        t0 = time.perf_counter()
         write_report(result, ds, dict(zip(names, extractors)), cfg, md)
+        seconds["report"] = time.perf_counter() - t0
     return result
 
 
@@ -228,9 +237,12 @@ def _ground_truth(ds: PairDataset, p: PairRecord, flow: np.ndarray, cfg: EvalCon
         if xyz is None or xyz.shape != (rec1.height, rec1.width, 3):
             raise DatasetError(f"{ds.root / 'geometry' / (p.image1 + '.npz')}: xyz has shape "
                                f"{None if xyz is None else xyz.shape}, expected ({rec1.height}, {rec1.width}, 3)")
-        K2 = rec2.camera.K
     except (DatasetError, ValueError, KeyError) as e:
         return None, None, None, None, f"error: {e}"
+    try:
+        K2 = rec2.camera.K
+    except ValueError:  # no usable intrinsics for image 2: matching is still scored
+        return None, None, None, None, "no_camera"
     gt = ground_truth_pose(xyz, flow, K2, cfg.pose)
     label_R = rec2.pose.R if rec2.has_pose else None
     if gt is None or gt.n_inliers < cfg.pose.min_inliers:

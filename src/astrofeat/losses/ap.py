@@ -108,6 +108,11 @@ class APLoss(nn.Module):
         """``(Q,)`` offset ``o`` such that ``u = sim / delta + o`` (see above)."""
         return lower.to(dtype) + 1.0 - self.max_sim / self.delta
 
+    def counts_from_sums(self, sums: Tensor, n: Tensor, lower: Tensor) -> Tensor:
+        """``(Q, 2)`` counts ``C_l, C_{l+1}`` from ramp sums ``(Σ clamp(u, 0, 1), Σ clamp(u, -1, 0))`` of ``n`` entries."""
+        c_l1 = torch.where(lower == self.nq - 2, n, sums[:, 1] + n)
+        return torch.stack((sums[:, 0], c_l1), dim=1)
+
     def counts_from_ramp(self, u: Tensor, lower: Tensor, valid: Tensor | None = None) -> Tensor:
         """``(Q, 2)``: ``C_l`` and ``C_{l+1}`` of entries with ramp argument ``u (Q, M)``."""
         c_l = u.clamp(0.0, 1.0)
@@ -117,8 +122,21 @@ class APLoss(nn.Module):
         else:
             c_l, c_l1 = c_l * valid, c_l1 * valid
             n = valid.sum(1).to(u.dtype)
-        c_l1 = torch.where(lower == self.nq - 2, n, c_l1.sum(1) + n)
-        return torch.stack((c_l.sum(1), c_l1), dim=1)
+        return self.counts_from_sums(torch.stack((c_l.sum(1), c_l1.sum(1)), dim=1), n, lower)
+
+    def counts_from_product(self, queries: Tensor, database: Tensor, lower: Tensor, chunk_elements: int = 524_288
+                            ) -> Tensor:
+        """``(Q, 2)`` counts of similarities ``queries @ database.T`` without storing that matrix.
+
+        Args:
+            queries: ``(Q, D)``; database: ``(N, D)`` (unit vectors, so the product is cosine similarity).
+            lower: ``(Q,)`` lower bin of each query's positive, from :meth:`positive_bins`.
+            chunk_elements: similarities per chunk, forward and backward (cache-sized by default).
+        """
+        offset = self.ramp_offset(lower, queries.dtype)
+        chunk = max(1, chunk_elements // max(1, database.shape[0]))
+        sums = _RampSums.apply(queries, database, offset, 1.0 / self.delta, chunk)
+        return self.counts_from_sums(sums, queries.new_full((queries.shape[0],), float(database.shape[0])), lower)
 
     def cumulative_counts(self, sim: Tensor, lower: Tensor, valid: Tensor | None = None) -> Tensor:
         """``(Q, 2)``: ``C_l`` and ``C_{l+1}`` of entries ``sim (Q, M)`` (optionally only where ``valid``)."""
@@ -151,3 +169,41 @@ def exact_average_precision(sim: Tensor, labels: Tensor) -> Tensor:
     hits = y.cumsum(1)
     ranks = torch.arange(1, sim.shape[1] + 1, dtype=sim.dtype, device=sim.device)
     return (y * hits / ranks).sum(1) / y.sum(1).clamp_min(1e-12)
+
+
+class _RampSums(torch.autograd.Function):
+    """``(Q, 2)``: ``Σ_j clamp(u, 0, 1)`` and ``Σ_j clamp(u, -1, 0)`` with ``u = scale q @ d.T + offset``.
+
+    Chunked over queries; only the inputs are saved, and the backward pass recomputes ``u`` chunk by
+    chunk, so the (Q, N) similarity matrix never exists as a whole (N = all distractors of a batch).
+    """
+
+    @staticmethod
+    def forward(ctx, q: Tensor, d: Tensor, offset: Tensor, scale: float, chunk: int) -> Tensor:  # type: ignore[override]
+        out = q.new_empty(q.shape[0], 2)
+        for i in range(0, q.shape[0], chunk):
+            u = torch.addmm(offset[i:i + chunk, None], q[i:i + chunk], d.T, alpha=scale)
+            out[i:i + chunk, 0] = u.clamp(0.0, 1.0).sum(1)
+            out[i:i + chunk, 1] = u.clamp(-1.0, 0.0).sum(1)
+        ctx.save_for_backward(q, d, offset)
+        ctx.scale, ctx.chunk = scale, chunk
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        q, d, offset = ctx.saved_tensors
+        need_q, need_d = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_q = torch.zeros_like(q) if need_q else None
+        grad_d = torch.zeros_like(d) if need_d else None
+        zero = q.new_zeros(())
+        for i in range(0, q.shape[0], ctx.chunk):
+            sl = slice(i, i + ctx.chunk)
+            u = torch.addmm(offset[sl, None], q[sl], d.T, alpha=ctx.scale)
+            g0, g1 = grad[sl, 0:1], grad[sl, 1:2]
+            # slope 1 of the first ramp on (0, 1), of the second on (-1, 0)
+            gu = torch.where(u > 0, torch.where(u < 1, g0, zero), torch.where(u > -1, g1, zero)) * ctx.scale
+            if need_q:
+                grad_q[sl] = gu @ d
+            if need_d:
+                grad_d.addmm_(gu.T, q[sl])
+        return grad_q, grad_d, None, None, None

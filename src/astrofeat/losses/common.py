@@ -2,8 +2,9 @@
 
 Every network returns ``dict(des=(B, D, H/s, W/s) L2-normalised, det=(B, 1, H, W), qlt=(B, 1, H, W))``
 (DESIGN.md, "Dense network output"). The losses compute in float32 even inside a bf16 autocast
-region (AP bin counts and log-probabilities lose too much in bf16); float64 inputs stay float64
-so that ``torch.autograd.gradcheck`` can be run on them.
+region (AP bin counts and log-probabilities lose too much in bf16): detection maps are cast on
+entry, descriptor maps only where they are sampled. Float64 inputs stay float64 so that
+``torch.autograd.gradcheck`` can be run on them.
 """
 from __future__ import annotations
 
@@ -37,7 +38,9 @@ def unpack_output(out: Mapping[str, Tensor], name: str, keys: tuple[str, ...] = 
             raise ValueError(f"{name}[{k!r}]: expected a (B, C, H, W) tensor, got {shape}")
         if k in ("det", "qlt") and t.shape[1] != 1:
             raise ValueError(f"{name}[{k!r}]: expected one channel (B, 1, H, W), got {tuple(t.shape)}")
-        result.append(loss_dtype(t))
+        # dense descriptor maps stay in their dtype (bf16 under autocast): the losses cast only what
+        # they sample, instead of copying the whole (B, D, H, W) map to float32
+        result.append(t if k == "des" else loss_dtype(t))
     return tuple(result)
 
 
@@ -96,11 +99,13 @@ class _GatheredCosine(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, queries: Tensor, table: Tensor, index: Tensor, chunk: int) -> Tensor:  # type: ignore[override]
+        q_n, k_n = index.shape
         out = queries.new_empty(index.shape)
-        for i in range(0, index.shape[0], chunk):
-            g = table[index[i:i + chunk]]  # (Qc, K, D)
-            norm = g.norm(dim=-1).clamp_min(1e-12)
-            out[i:i + chunk] = (g * queries[i:i + chunk, None, :]).sum(-1) / norm
+        for i in range(0, q_n, chunk):
+            idx = index[i:i + chunk]
+            g = table.index_select(0, idx.reshape(-1)).view(idx.shape[0], k_n, -1).to(queries.dtype)  # (Qc, K, D)
+            dots = torch.bmm(g, queries[i:i + chunk, :, None])[..., 0]
+            out[i:i + chunk] = dots / g.norm(dim=-1).clamp_min(1e-12)
         ctx.save_for_backward(queries, table, index)
         ctx.chunk = chunk
         return out
@@ -111,25 +116,24 @@ class _GatheredCosine(torch.autograd.Function):
         need_q, need_t = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_q = torch.zeros_like(queries) if need_q else None
         grad_t = torch.zeros_like(table) if need_t else None
-        chunk = ctx.chunk
-        for i in range(0, index.shape[0], chunk):
-            idx = index[i:i + chunk]
-            g = table[idx]
-            norm = g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-            g_hat = g / norm
-            go = grad_out[i:i + chunk, :, None]  # (Qc, K, 1)
+        q_n, k_n = index.shape
+        for i in range(0, q_n, ctx.chunk):
+            idx = index[i:i + ctx.chunk]
+            q = queries[i:i + ctx.chunk]
+            g = table.index_select(0, idx.reshape(-1)).view(idx.shape[0], k_n, -1).to(queries.dtype)
+            norm = g.norm(dim=-1).clamp_min(1e-12)
+            a = grad_out[i:i + ctx.chunk] / norm  # (Qc, K)
             if need_q:
-                grad_q[i:i + chunk] = (go * g_hat).sum(1)
+                grad_q[i:i + ctx.chunk] = torch.bmm(a[:, None, :], g)[:, 0]
             if need_t:
-                q = queries[i:i + chunk, None, :]
-                cos = (g_hat * q).sum(-1, keepdim=True)
-                # d cos(q, t) / dt = (q - cos t_hat) / |t|
-                contrib = go * (q - cos * g_hat) / norm
-                grad_t.index_add_(0, idx.reshape(-1), contrib.reshape(-1, table.shape[1]))
+                cos = torch.bmm(g, q[:, :, None])[..., 0] / norm
+                # d cos(q, t) / dt = (q - cos t / |t|) / |t|
+                contrib = torch.addcmul(a[..., None] * q[:, None, :], (a * cos / norm)[..., None], g, value=-1.0)
+                grad_t.index_add_(0, idx.reshape(-1), contrib.view(-1, table.shape[1]).to(table.dtype))
         return grad_q, grad_t, None, None
 
 
-def gathered_cosine(queries: Tensor, table: Tensor, index: Tensor, chunk: int = 1024) -> Tensor:
+def gathered_cosine(queries: Tensor, table: Tensor, index: Tensor, chunk: int = 256) -> Tensor:
     """``out[q, k] = <queries[q], table[index[q, k]]> / |table[index[q, k]]|``.
 
     The cosine similarity of each (unit) query to ``K`` rows of a large table (e.g. every pixel
@@ -138,7 +142,7 @@ def gathered_cosine(queries: Tensor, table: Tensor, index: Tensor, chunk: int = 
 
     Args:
         queries: ``(Q, D)``, expected L2-normalised (the table rows are normalised here).
-        table: ``(N, D)``.
+        table: ``(N, D)``, any float dtype (e.g. bf16); gathered rows are computed in ``queries``' dtype.
         index: ``(Q, K)`` long row indices into ``table``.
         chunk: queries per chunk (memory ``chunk * K * D`` transiently).
 

@@ -42,11 +42,10 @@ from typing import Mapping
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.utils.checkpoint import checkpoint
 
 from astrofeat.losses.ap import APLoss
-from astrofeat.losses.common import (check_flow, check_stride1, flow_targets, gathered_cosine, ring_offsets,
-                                     unpack_output)
+from astrofeat.losses.common import (check_flow, check_stride1, flow_targets, gathered_cosine, loss_dtype,
+                                     ring_offsets, unpack_output)
 
 
 @dataclass
@@ -64,7 +63,7 @@ class R2D2LossConfig:
     query_ratio: float = 1 / 64  # queries per valid image-1 pixel
     distractor_ratio: float = 1 / 64  # distractors per image-2 pixel of the batch
     nq: int = 20  # AP quantisation bins
-    ap_chunk_elements: int = 524_288  # similarities per checkpointed chunk (memory, not results)
+    ap_chunk_elements: int = 524_288  # distractor similarities per chunk (speed/memory, not results)
 
     def __post_init__(self) -> None:
         checks = [
@@ -155,7 +154,10 @@ def peaky_loss(rep: Tensor, n_rep: int) -> Tensor:
     h, w = rep.shape[2:]
     if h < n_rep or w < n_rep:
         raise ValueError(f"peaky_loss: maps of {h}x{w} px are smaller than the window size n_rep={n_rep}")
-    return -(F.max_pool2d(rep, n_rep, stride=1) - F.avg_pool2d(rep, n_rep, stride=1)).mean()
+    # both window statistics are separable: rows then columns costs O(2 n_rep), not O(n_rep²), per pixel
+    window_max = F.max_pool2d(F.max_pool2d(rep, (1, n_rep), stride=1), (n_rep, 1), stride=1)
+    window_mean = F.avg_pool2d(F.avg_pool2d(rep, (1, n_rep), stride=1), (n_rep, 1), stride=1)
+    return -(window_max - window_mean).mean()
 
 
 @dataclass
@@ -271,11 +273,11 @@ class R2D2Loss(nn.Module):
             return des1.sum() * 0.0, 0.0, 0.0, 0, n_d
 
         # descriptors are normalised at the sampled points only (a no-op for contract-conforming maps)
-        q_des = F.normalize(des1[s.q_b, :, s.q_yx1[:, 0], s.q_yx1[:, 1]], dim=-1)  # (Q, D)
+        q_des = F.normalize(loss_dtype(des1[s.q_b, :, s.q_yx1[:, 0], s.q_yx1[:, 1]]), dim=-1)  # (Q, D)
         q_rel = qlt1[s.q_b, 0, s.q_yx1[:, 0], s.q_yx1[:, 1]]  # (Q,)
         table2 = des2.permute(0, 2, 3, 1).reshape(-1, dim)  # a view when des2 is channels_last
         d_flat = (s.d_b * h2 + s.d_xy[:, 1]) * w2 + s.d_xy[:, 0]
-        d_des = F.normalize(table2[d_flat], dim=-1)  # (N_d, D)
+        d_des = F.normalize(loss_dtype(table2[d_flat]), dim=-1)  # (N_d, D)
 
         # positive candidates and the hard-negative ring around each true location
         offsets = torch.cat((self.pos_offsets, self.neg_offsets))
@@ -287,29 +289,23 @@ class R2D2Loss(nn.Module):
         pos_sim = ring_sim[:, :n_pos].masked_fill(~inside[:, :n_pos], -2.0).max(dim=1).values  # centre is inside
         neg_sim, neg_valid = ring_sim[:, n_pos:], inside[:, n_pos:]
 
-        # queries (sorted by pair) in chunks within one pair, so the distractor exclusion disc only
-        # has to be checked against that pair's own distractors (sorted by pair too)
+        # queries pair by pair (they are sorted by pair), so the distractor exclusion disc only has to
+        # be checked against that pair's own distractors (sorted by pair too)
         q_bounds = torch.searchsorted(s.q_b, torch.arange(bsz + 1, device=s.q_b.device)).tolist()
         d_bounds = torch.searchsorted(s.d_b, torch.arange(bsz + 1, device=s.d_b.device)).tolist()
-        chunk = max(1, self.config.ap_chunk_elements // (1 + neg_sim.shape[1] + n_d))
-        use_checkpoint = torch.is_grad_enabled() and (des1.requires_grad or des2.requires_grad)
         aps = []
         for b in range(bsz):
-            for i in range(q_bounds[b], q_bounds[b + 1], chunk):
-                sl = slice(i, min(i + chunk, q_bounds[b + 1]))
-                args = (q_des[sl], pos_sim[sl], neg_sim[sl], neg_valid[sl], s.q_xy2[sl], d_des,
-                        s.d_xy[d_bounds[b]:d_bounds[b + 1]], d_bounds[b])
-                if use_checkpoint:
-                    aps.append(checkpoint(self._chunk_ap, *args, use_reentrant=False, preserve_rng_state=False))
-                else:
-                    aps.append(self._chunk_ap(*args))
+            sl = slice(q_bounds[b], q_bounds[b + 1])
+            if sl.start < sl.stop:
+                aps.append(self._pair_ap(q_des[sl], pos_sim[sl], neg_sim[sl], neg_valid[sl], s.q_xy2[sl], d_des,
+                                         s.d_xy[d_bounds[b]:d_bounds[b + 1]], d_bounds[b]))
         ap = torch.cat(aps)
         loss = -(ap * q_rel + kappa * (1.0 - q_rel)).mean()
         return loss, float(ap.detach().mean()), float(q_rel.detach().mean()), n_q, n_d
 
-    def _chunk_ap(self, q_des: Tensor, pos_sim: Tensor, neg_sim: Tensor, neg_valid: Tensor, q_xy2: Tensor,
-                  d_des: Tensor, own_d_xy: Tensor, own_start: int) -> Tensor:
-        """AP ``(Qc,)`` of a chunk of queries of one pair.
+    def _pair_ap(self, q_des: Tensor, pos_sim: Tensor, neg_sim: Tensor, neg_valid: Tensor, q_xy2: Tensor,
+                 d_des: Tensor, own_d_xy: Tensor, own_start: int) -> Tensor:
+        """AP ``(Qc,)`` of the queries of one pair.
 
         Args:
             q_des: ``(Qc, D)`` unit query descriptors; pos_sim ``(Qc,)``; neg_sim, neg_valid ``(Qc, K)``.
@@ -319,14 +315,12 @@ class R2D2Loss(nn.Module):
         """
         lower, share = self.ap.positive_bins(pos_sim)
         counts = self.ap.cumulative_counts(neg_sim, lower, neg_valid)
-        # the ramp argument of APLoss straight from one matrix product: u = sim / Δ + o
-        offset = self.ap.ramp_offset(lower, q_des.dtype)[:, None]
-        u = torch.addmm(offset, q_des, d_des.T, alpha=1.0 / self.ap.delta)  # (Qc, N_d)
-        counts = counts + self.ap.counts_from_ramp(u, lower)
-        if own_d_xy.shape[0] > 0:
+        counts = counts + self.ap.counts_from_product(q_des, d_des, lower, self.config.ap_chunk_elements)
+        n_own = own_d_xy.shape[0]
+        if n_own > 0:
             # this pair's distractors inside the r_neg disc are not negatives: take them back out
             d2 = ((own_d_xy[None, :, :] - q_xy2[:, None, :]) ** 2).sum(-1)
             near = d2 < self.config.r_neg ** 2
-            own = u[:, own_start:own_start + own_d_xy.shape[0]]
-            counts = counts - self.ap.counts_from_ramp(own, lower, near)
+            own_sim = q_des @ d_des[own_start:own_start + n_own].T
+            counts = counts - self.ap.cumulative_counts(own_sim, lower, near)
         return self.ap.ap_from_counts(share, counts)

@@ -22,13 +22,10 @@ logs and saves. On a CPU one process is used.
 from __future__ import annotations
 
 import contextlib
-import csv
-import hashlib
 import inspect
 import json
 import math
 import os
-import platform
 import signal
 import time
 from pathlib import Path
@@ -42,54 +39,14 @@ from astrofeat.data.torch_datasets import (PairTrainingSet, PairValidationSet, S
                                            collate, worker_init_fn)
 from astrofeat.io import atomic_write_text
 from astrofeat.train.config import TrainConfig, loss_schema
+from astrofeat.train.logs import CsvLog, summary_writer
+from astrofeat.train.runtime import hardware_description, step_seed, use_bf16
 from astrofeat.train.state import STATE_FILE, load_trainer_state, save_trainer_state
 from astrofeat.train.validation import distill_loss, pair_m_score
 
 #: config keys that may differ between a run and its resumption (they do not change the numbers)
 RESUMABLE_CHANGES = ("train.steps", "train.val_every", "train.checkpoint_every", "train.log_every",
                      "train.max_nonfinite", "runtime.", "data.workers", "name")
-
-
-def cpu_has_bf16_matmul() -> bool:
-    """True when the CPU has bf16 matrix units (AMX-BF16 or AVX512-BF16) that oneDNN can use."""
-    if not torch.backends.mkldnn.is_available():
-        return False
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
-def use_bf16(setting: str, device: torch.device) -> bool:
-    """Resolve ``runtime.bf16`` ('auto', 'on', 'off') for ``device``."""
-    if setting == "off":
-        return False
-    if setting == "on":
-        return True
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return cpu_has_bf16_matmul()
-
-
-def hardware_description(device: torch.device) -> str:
-    if device.type == "cuda":
-        return f"{torch.cuda.get_device_name(device)} (CUDA)"
-    name = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                name = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{name}, {torch.get_num_threads()} threads"
-
-
-def step_seed(seed: int, rank: int, step: int) -> int:
-    """Seed of one step's loss sampling (64-bit, from a hash so neighbouring steps are unrelated)."""
-    h = hashlib.blake2b(f"{seed}/{rank}/{step}".encode(), digest_size=8).digest()
-    return int.from_bytes(h, "little") & ((1 << 63) - 1)
 
 
 def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -109,49 +66,6 @@ def build_loss(cfg: TrainConfig) -> torch.nn.Module:
     """The loss named by ``cfg.loss`` with its strict typed config."""
     cls, schema = loss_schema(cfg.loss.name)
     return cls(load_config(schema, base=dict(cfg.loss.config or {})))
-
-
-class _CsvLog:
-    """Append-only CSV whose columns are fixed by the first row written (resumes keep the header)."""
-
-    def __init__(self, path: Path, truncate_after_step: int | None = None):
-        self.path, self.fields = path, None
-        if path.is_file():
-            with open(path, newline="") as f:
-                rows = list(csv.DictReader(f))
-                self.fields = list(rows[0].keys()) if rows else None
-            if truncate_after_step is not None and rows:
-                # a killed run may have logged steps after its last checkpoint: drop them
-                kept = [r for r in rows if int(float(r.get("step", 0) or 0)) <= truncate_after_step]
-                self._write_all(kept)
-
-    def _write_all(self, rows: list[dict]) -> None:
-        with open(self.path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
-            w.writeheader()
-            w.writerows(rows)
-
-    def write(self, row: dict) -> None:
-        new = self.fields is None
-        if new:
-            self.fields = list(row.keys())
-        with open(self.path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
-            if new:
-                w.writeheader()
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-
-
-def _summary_writer(path: Path):
-    """TensorBoard writer (torch.utils.tensorboard, else tensorboardX); None when neither is installed."""
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:
-            return None
-    return SummaryWriter(str(path))
 
 
 class Trainer:
@@ -211,6 +125,7 @@ class Trainer:
         self._loss_takes_generator = "generator" in inspect.signature(self.loss.forward).parameters
 
         self._build_data()
+        self._resumed, self._logs_opened = bool(resume), False
         if resume:
             self._load_state()
         if self.is_main:
@@ -436,8 +351,7 @@ class Trainer:
         way; SIGINT/SIGTERM finish the current step, save and stop. Returns a summary dict."""
         t_cfg = self.cfg.train
         stop = min(t_cfg.steps, until) if until is not None else t_cfg.steps
-        start = self.step
-        logs = self._open_logs(resumed=start > 0)
+        logs = self._open_logs()
         interrupted = {"flag": False}
         handlers = self._install_signals(interrupted)
         bar = None
@@ -486,18 +400,21 @@ class Trainer:
         return {"step": self.step, "skipped": self.skipped, "best": self.best, "wall_time_s": self.wall_time,
                 "out": str(self.out), "interrupted": interrupted["flag"]}
 
-    def _open_logs(self, resumed: bool) -> dict:
+    def _open_logs(self) -> dict:
+        """CSV logs and the TensorBoard writer. The first ``fit`` of a fresh run starts new CSVs; the
+        first of a resumed run drops rows a killed run wrote after its checkpoint."""
         if not self.is_main:
             return {"tb": None}
         self.out.mkdir(parents=True, exist_ok=True)
-        cut = self.step if resumed else None
-        if not resumed:
+        first, self._logs_opened = not self._logs_opened, True
+        if first and not self._resumed:
             for name in ("train.csv", "val.csv", "events.csv"):
                 (self.out / name).unlink(missing_ok=True)
-        logs = {name: _CsvLog(self.out / f"{name}.csv", cut) for name in ("train", "val", "events")}
-        if resumed:
+        cut = self.step if first and self._resumed else None
+        logs = {name: CsvLog(self.out / f"{name}.csv", cut) for name in ("train", "val", "events")}
+        if first and self._resumed:
             logs["events"].write({"step": self.step, "event": "resumed", "loss": "", "grad_norm": ""})
-        logs["tb"] = _summary_writer(self.out / "tb")
+        logs["tb"] = summary_writer(self.out / "tb")
         return logs
 
     def _log_step(self, terms: dict, logs: dict, bar) -> None:
@@ -544,4 +461,4 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, until: int | 
     return summary
 
 
-__all__ = ["Trainer", "train", "cpu_has_bf16_matmul", "use_bf16", "step_seed", "build_loss"]
+__all__ = ["Trainer", "train", "build_loss", "config_differences"]

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Mapping, Sequence
+from typing import Any, List, Mapping, Sequence
 
 import numpy as np
 
@@ -50,13 +50,14 @@ class ParameterSpec:
     range: List[Any] = field(default_factory=list)
     group: str = ""
     label: str = ""
-    choice_overrides: Dict[str, List[str]] = field(default_factory=dict)
+    choice_overrides: Any = None  # a mapping; typed Any so YAML may add keys (OmegaConf struct mode)
 
     # ------------------------------------------------------------------ checks
 
     def check(self, where: str = "space") -> "ParameterSpec":
         """Raise ``ValueError`` naming ``where`` and the parameter if the spec is inconsistent."""
         at = f"{where}: parameter {self.name!r}"
+        self.choice_overrides = _overrides_map(self.choice_overrides, at)
         if not _NAME.match(self.name or ""):
             raise ValueError(f"{where}: parameter name {self.name!r} must be an identifier (letters, digits, _)")
         if self.type not in TYPES:
@@ -196,6 +197,19 @@ class ParameterSpec:
 
     def describe_range(self) -> str:
         return _describe(self, self.range)
+
+
+def _overrides_map(value: Any, at: str) -> dict[str, list[str]]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{at}: choice_overrides must map choices to lists of overrides, got {value!r}")
+    out = {}
+    for k, v in value.items():
+        if isinstance(v, str) or not all(isinstance(o, str) and "=" in o for o in (v or [])):
+            raise ValueError(f"{at}: choice_overrides[{k!r}] must be a list of key=value overrides, got {v!r}")
+        out[str(k).lower() if isinstance(k, bool) else str(k)] = list(v or [])
+    return out
 
 
 def _choice_id(c: Any) -> tuple:

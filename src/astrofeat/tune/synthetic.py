@@ -23,9 +23,9 @@ import math
 import os
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterator, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 
@@ -46,8 +46,8 @@ class SyntheticConfig:
     start_log: append one JSON line per runner start to this file (empty: no log).
     """
 
-    optimum: Dict[str, Any] = field(default_factory=dict)
-    relevance: Dict[str, float] = field(default_factory=dict)
+    optimum: Any = None  # mappings; typed Any so YAML may add keys (OmegaConf struct mode)
+    relevance: Any = None
     width: float = 0.25
     peak: float = 1.0
     noise: float = 0.0
@@ -60,11 +60,18 @@ class SyntheticConfig:
 
     def check(self, space: SearchSpace, where: str = "trial.synthetic") -> "SyntheticConfig":
         for what in ("optimum", "relevance"):
+            value = getattr(self, what) or {}
+            if not isinstance(value, Mapping):
+                raise ValueError(f"{where}.{what}: must map parameter names to values, got {value!r}")
+            setattr(self, what, dict(value))
             unknown = sorted(set(getattr(self, what)) - set(space.names))
             if unknown:
                 raise ValueError(f"{where}.{what}: {unknown} are not parameters of the space ({space.names})")
         for name, value in self.optimum.items():
             space[name].coerce(value)
+        for name, value in self.relevance.items():
+            if not isinstance(value, (int, float)) or value < 0:
+                raise ValueError(f"{where}.relevance.{name}: must be a number >= 0, got {value!r}")
         if self.width <= 0 or self.noise < 0 or self.tau < 0 or self.step_seconds < 0:
             raise ValueError(f"{where}: need width > 0 and noise, tau, step_seconds >= 0")
         if self.fail_at_step and not self.fail_marker_dir:
@@ -75,9 +82,10 @@ class SyntheticConfig:
 def optimum_unit(space: SearchSpace, cfg: SyntheticConfig) -> np.ndarray:
     """(D,) unit-cube coordinates of the known optimum."""
     u = np.full(len(space), 0.5)
+    optimum = cfg.optimum or {}
     for j, p in enumerate(space):
-        if p.name in cfg.optimum:
-            u[j] = p.to_unit(cfg.optimum[p.name])
+        if p.name in optimum:
+            u[j] = p.to_unit(optimum[p.name])
         elif p.unit_grid() is not None:  # the centre of a discrete range is the middle value
             u[j] = space.snap(u[None])[0, j]
     return u
@@ -86,7 +94,7 @@ def optimum_unit(space: SearchSpace, cfg: SyntheticConfig) -> np.ndarray:
 def objective(space: SearchSpace, cfg: SyntheticConfig, points: np.ndarray) -> np.ndarray:
     """f(u) of (N, D) unit-cube points ``points``: (N,) noise-free values of the fully trained bump."""
     u = np.atleast_2d(points)
-    w = np.array([float(cfg.relevance.get(n, 1.0)) for n in space.names])
+    w = np.array([float((cfg.relevance or {}).get(n, 1.0)) for n in space.names])
     d2 = ((u - optimum_unit(space, cfg)[None]) ** 2 * w[None]).sum(1)
     return cfg.peak * np.exp(-0.5 * d2 / cfg.width ** 2)
 

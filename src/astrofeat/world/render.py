@@ -213,17 +213,22 @@ class Renderer:
         within the shadow-ray offset of the point) and that face must face the viewpoint."""
         points = np.asarray(points, np.float64)
         viewpoint = np.asarray(viewpoint, np.float64)
-        out = np.zeros(len(points), dtype=bool)
         if len(points) == 0:
-            return out
+            return np.zeros(0, dtype=bool)
         d = points - viewpoint
         dist = np.linalg.norm(d, axis=1)
         d /= dist[:, None]
         front = np.einsum("ij,ij->i", self.face_normals[faces], d) < 0
-        hit_face, t, _, _ = self.cast(viewpoint, d)
-        same = hit_face == faces
-        near = np.abs(t - dist) <= self.offset
-        return front & (same | near)
+        hit_face = np.asarray(self._rays.intersects_first(np.broadcast_to(viewpoint, d.shape), d), np.int64)
+        out = front & (hit_face == faces)
+        # another face first: visible only if that hit is at the point itself (a shared edge)
+        other = np.flatnonzero(front & (hit_face != faces) & (hit_face >= 0))
+        if len(other):
+            tri = self.faces[hit_face[other]]
+            t, _, _ = moller_trumbore(viewpoint, d[other], self.vertices[tri[:, 0]], self.vertices[tri[:, 1]],
+                                      self.vertices[tri[:, 2]])
+            out[other] = np.abs(t - dist[other]) <= self.offset
+        return out
 
     def _pixels_in_view(self, camera: Camera, pose: Pose) -> np.ndarray:
         """Flat indices of the pixels in the bounding box of the body's projected convex hull

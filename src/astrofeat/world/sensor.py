@@ -8,7 +8,7 @@ stars stay mostly imperceptible next to the lit body. :class:`Sensor` does the s
    (default the 99.5th) fills ``exposure_fill`` (80 %) of the full well ("optimal integration");
 2. stars: a Poisson number of point sources per megapixel with power-law fluxes, blurred by a
    Gaussian PSF, only where the sky is visible;
-3. electrons: Poisson(signal + stars + dark) clipped at the full well, plus Gaussian read noise;
+3. electrons: Poisson(signal + stars + dark) plus Gaussian read noise, clipped at the full well;
 4. ADC: ``DN = round(bias + e / gain)`` clipped to ``[0, 2^bits - 1]``.
 
 :func:`to_uint8` then applies eq. 15 (:func:`astrofeat.data.preprocess.stretch_to_uint8`).
@@ -27,6 +27,8 @@ class Sensor:
     """Sensor and sky parameters (defaults: a generic 12-bit navigation camera).
 
     full_well_e:          full-well capacity, electrons.
+    gain_e_per_dn:        ADC gain, electrons per DN; ``None``: the full well spans the ADC range
+                          above the bias (see :attr:`gain`).
     bits:                 ADC depth.
     bias_dn:              ADC offset, DN.
     read_noise_e:         readout noise standard deviation, electrons.
@@ -39,6 +41,7 @@ class Sensor:
     """
 
     full_well_e: float = 20000.0
+    gain_e_per_dn: float | None = None
     bits: int = 12
     bias_dn: float = 40.0
     read_noise_e: float = 12.0
@@ -57,6 +60,7 @@ class Sensor:
             "dark_e": self.dark_e >= 0, "exposure_percentile": 0 < self.exposure_percentile <= 100,
             "exposure_fill": 0 < self.exposure_fill <= 1, "star_density_per_mpx": self.star_density_per_mpx >= 0,
             "star_min_e": 0 < self.star_min_e <= self.star_max_e, "psf_sigma_px": self.psf_sigma_px > 0,
+            "gain_e_per_dn": self.gain_e_per_dn is None or self.gain_e_per_dn > 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -67,8 +71,10 @@ class Sensor:
         return 2**self.bits - 1
 
     @property
-    def gain_e_per_dn(self) -> float:
-        """Electrons per DN: the full well spans the ADC range above the bias."""
+    def gain(self) -> float:
+        """Electrons per DN: ``gain_e_per_dn``, or by default the full well over the ADC range above the bias."""
+        if self.gain_e_per_dn is not None:
+            return float(self.gain_e_per_dn)
         return self.full_well_e / (self.max_dn - self.bias_dn)
 
     def auto_exposure(self, radiance: np.ndarray) -> float:
@@ -133,9 +139,10 @@ class Sensor:
         if not (np.isfinite(k) and k >= 0):
             raise ValueError(f"exposure must be 'auto' or a non-negative number, got {exposure!r}")
         electrons = k * rad + self.star_field(rad.shape, rng) * sky + self.dark_e
-        electrons = np.minimum(rng.poisson(electrons).astype(np.float64), self.full_well_e)
+        electrons = rng.poisson(electrons).astype(np.float64)
         electrons += rng.normal(0.0, self.read_noise_e, size=rad.shape)
-        dn = np.round(self.bias_dn + electrons / self.gain_e_per_dn)
+        electrons = np.minimum(electrons, self.full_well_e)  # a full well reads as the ADC maximum
+        dn = np.round(self.bias_dn + electrons / self.gain)
         return np.clip(dn, 0, self.max_dn).astype(np.float32)
 
 

@@ -8,6 +8,7 @@ size-frequency distributions have cumulative slopes near -3).
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 from astrofeat.world.noise import GradientNoise, fractal_noise
@@ -170,3 +171,47 @@ def fractal_heights(vertices: np.ndarray, seed: int, amplitude: float, longest_w
     # fractal_noise is normalised by the octave weights; undo that so `amplitude` is the top octave's
     norm = (1 - pers**octaves) / (1 - pers)
     return amplitude * norm * ((1.0 - ridged_fraction) * smooth + ridged_fraction * ridge)
+
+
+def vertex_areas(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Area attributed to each vertex: a third of each adjacent face's area, ``(V,)``."""
+    a = np.zeros(len(mesh.vertices))
+    np.add.at(a, mesh.faces.ravel(), np.repeat(mesh.area_faces / 3.0, 3))
+    return a
+
+
+def add_detail(mesh: trimesh.Trimesh, rng: np.random.Generator, seed: int, feature_max: float,
+               edge: float, relief: float, crater_coverage: float, boulder_coverage: float,
+               fractal_amplitude: float) -> trimesh.Trimesh:
+    """Displace ``mesh`` along its vertex normals by fractal relief, craters and boulders.
+
+    Args:
+        mesh: the surface in metres. rng, seed: sources of the feature fields.
+        feature_max: largest crater radius and fractal wavelength, metres (boulders: 0.4 of it).
+        edge: the mesh's edge length, metres: the smallest features span a few edges.
+        relief: scale of all heights (0: return ``mesh`` unchanged).
+        crater_coverage, boulder_coverage: summed feature area over the surface area.
+        fractal_amplitude: relief of the top fractal octave, metres.
+
+    Returns:
+        A new mesh with the same faces.
+    """
+    if relief <= 0:
+        return mesh
+    V = np.asarray(mesh.vertices)
+    N = np.asarray(mesh.vertex_normals)
+    area = vertex_areas(mesh)
+    total = float(area.sum())
+    tree = cKDTree(V)
+    h = fractal_heights(V, seed + 101, fractal_amplitude * relief, feature_max, 2.0 * edge)
+    c_lo, c_hi = 2.5 * edge, max(feature_max, 3.0 * edge)
+    n_c = min(count_for_coverage(total, c_lo, c_hi, 2.0, crater_coverage), 20000)
+    # depth/diameter from degraded (0.05) to fresh (0.18) simple craters
+    h = crater_heights(V, N, area, rng, n_c, c_lo, c_hi, depth_ratio=(0.05 * relief, 0.18 * relief),
+                       rim_ratio=0.035 * relief, base=h, tree=tree)
+    b_lo, b_hi = 1.6 * edge, max(0.4 * feature_max, 2.0 * edge)
+    n_b = min(count_for_coverage(total, b_lo, b_hi, 3.0, boulder_coverage), 20000)
+    h = boulder_heights(V, N, area, rng, n_b, b_lo, b_hi, aspect=(0.45 * relief, 0.85 * relief),
+                        seed=seed + 202, base=h, tree=tree)
+    return trimesh.Trimesh(vertices=V + N * h[:, None], faces=np.asarray(mesh.faces), process=False,
+                           validate=False)

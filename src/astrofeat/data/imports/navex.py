@@ -17,7 +17,7 @@ Assumptions, since the layout has no formal description (docs/missions.md):
 - pixel coordinates in flows are pixel centres at integers (the kd-tree method of sec. IV-B
   produces them from integer pixel indices);
 - xyz and depth are in ``geometry_units`` (default km, as the shape models), stored here in metres;
-  ``.sdw`` > 0.5 is shadow;
+  their NaN and inf (no surface) both become NaN, the format's "none"; ``.sdw`` > 0.5 is shadow;
 - in the sqlite file the image table is the one with a file-name column (``file``, ``filename``,
   ``rel_path``, ``path``, ``image``) and the most pose columns; ``id`` (or ``rowid``) keys it. A pose is
   read only when it has quaternion columns ``<p>qw, <p>qx, <p>qy, <p>qz`` (``p`` = ``sc_`` or
@@ -352,5 +352,7 @@ def _geometry(image_path: Path, shape: tuple[int, int], unit_m: float, skipped: 
     if xyz.shape[:2] != shape:
         skipped.append((str(fx), f"geometry is {xyz.shape[1]}x{xyz.shape[0]}, its image {shape[1]}x{shape[0]}"))
         return None
+    # the format's "no surface" is NaN; navex also uses inf (65535) for it
     xyz[~np.isfinite(xyz).all(axis=2)] = np.nan
+    depth = np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
     return xyz, depth, shadow

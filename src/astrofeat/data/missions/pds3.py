@@ -103,6 +103,9 @@ def _numbers(label, key: str, n: int, path: Path) -> np.ndarray | None:
     v = _value(label, key)
     if v is None:
         return None
+    v = getattr(v, "value", v)  # "(x, y, z) <km>" is one Quantity holding the list
+    if isinstance(v, (list, tuple)) and any(isinstance(x, str) for x in v):
+        return None
     arr = np.asarray([unit(x) for x in (v if isinstance(v, (list, tuple)) else [v])], float)
     if arr.size != n:
         raise MissionReadError(path, key, f"has {arr.size} values, expected {n}", "bad-value")

@@ -1,0 +1,74 @@
+"""Each network exports to ONNX with dynamic batch, H and W, and ONNX Runtime agrees with torch."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from astrofeat.deploy.onnx_export import OUTPUT_NAMES, export_onnx
+from astrofeat.models import build
+
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+torch.set_num_threads(2)
+
+# every distinct network graph: the two U-Net heads, R2D2-VGG gray / RGB with softmax head, and the
+# three LAFE backbones (lafe = lafe-mn3 without descriptor SE, lafe-sm = lafe-mn2; SE covered on mn3)
+CASES = {"hafe-r2d2": [], "hafe-disk": [], "r2d2-vgg": [], "r2d2-orig": [], "lafe-mn2": [],
+         "lafe-mn3": ["desc_se=true"], "lafe-en0": []}
+CHECKS = [(1, 64, 72), (3, 72, 80)]  # batch and sizes other than the batch-2 64x64 export example
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory):
+    cache: dict[str, tuple] = {}
+
+    def get(name: str):
+        if name not in cache:
+            torch.manual_seed(0)
+            model = build(name, overrides=CASES[name]).eval()
+            for m in model.modules():  # non-trivial BatchNorm statistics, so folding errors would show
+                if isinstance(m, torch.nn.BatchNorm2d):
+                    m.running_mean.uniform_(-0.1, 0.1)
+                    m.running_var.uniform_(0.5, 1.5)
+            path = tmp_path_factory.mktemp("onnx") / f"{name}.onnx"
+            used = export_onnx(model, path)
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads = 2
+            cache[name] = (model, path, used, ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"]))
+        return cache[name]
+
+    return get
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_onnx_matches_torch(exported, name: str) -> None:
+    model, path, used, session = exported(name)
+    assert used == "dynamo"
+    assert [o.name for o in session.get_outputs()] == list(OUTPUT_NAMES)
+    dims = session.get_inputs()[0].shape
+    assert all(isinstance(d, str) for d in (dims[0], dims[2], dims[3])) and dims[1] == 1  # symbolic B, H, W
+    g = torch.Generator().manual_seed(5)
+    for b, h, w in CHECKS:
+        x = torch.rand(b, 1, h, w, generator=g)
+        with torch.no_grad():
+            ref = model(x)
+        got = dict(zip(OUTPUT_NAMES, session.run(None, {"image": x.numpy()})))
+        for k in OUTPUT_NAMES:
+            assert got[k].shape == tuple(ref[k].shape), (k, b, h, w)
+            np.testing.assert_allclose(got[k], ref[k].numpy(), rtol=0, atol=1e-4, err_msg=f"{name} {k} {b}x{h}x{w}")
+
+
+def test_lafe_graph_has_no_resize(exported) -> None:
+    _, path, _, session = exported("lafe-mn2")
+    ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+    assert "Resize" not in ops and "DepthToSpace" in ops
+    des = session.run(["des"], {"image": np.zeros((1, 1, 512, 512), np.float32)})[0]
+    assert des.shape == (1, 128, 64, 64)
+
+
+def test_export_rejects_bad_example_size(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="multiples of 16"):
+        export_onnx(build("lafe"), tmp_path / "x.onnx", example_size=(72, 64))
