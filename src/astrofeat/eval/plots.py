@@ -101,7 +101,12 @@ def metric_violins(rows: list[dict], path: str | Path, title: str) -> Path:
         if log:
             if not any(len(f) for f in finite):
                 ax.text(0.5, 0.5, "no pose evaluated", ha="center", va="center", transform=ax.transAxes)
-            ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{10 ** v:g}"))
+            lo, hi = ax.get_ylim()
+            nice = np.log10([m * 10.0 ** e for e in range(-4, 4) for m in (1, 2, 5)])
+            ticks = nice[(nice >= lo) & (nice <= hi)]
+            if len(ticks) >= 2:
+                ax.set_yticks(ticks)
+            ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{10 ** v:.3g}"))
             for p, g in zip(pos, groups):
                 st = [r.get("pose_status") for r in g if r.get("pose_status") in ("ok", "failed")]
                 if st:

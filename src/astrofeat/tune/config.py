@@ -77,11 +77,13 @@ class TrialSection:
     overrides: dot-list overrides applied to every trial before the point's own.
     objective_metric, objective_mode: the validation metric and whether higher (max) or lower (min)
     is better; a trial's score is the best of its validations, negated for min (sec. III-E-2, V-A:
-    M-Score for HAFE, the negated validation loss for LAFE)."""
+    M-Score for HAFE, the negated validation loss for LAFE). workdir: the folder relative paths
+    in the train config and overrides refer to (empty: where the search is started; recorded)."""
 
     runner: str = "astrofeat_train"
     train_config: str = ""
     overrides: List[str] = field(default_factory=list)
+    workdir: str = ""
     objective_metric: str = "m_score"
     objective_mode: str = "max"
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)

@@ -176,6 +176,7 @@ def _resume_config(out: Path, cfg: SearchConfig | None) -> SearchConfig:
     saved = load_search_config(saved_path)
     if cfg is None:
         return saved
+    cfg.trial.workdir = cfg.trial.workdir or saved.trial.workdir
     diffs = [k for k in _differences(search_config_dict(saved), search_config_dict(cfg))
              if not k.startswith(RESUMABLE) and k != "trial.overrides"]
     given, used = list(cfg.trial.overrides), list(saved.trial.overrides)
@@ -211,6 +212,7 @@ def run_search(cfg: SearchConfig | None, out: str | Path, resume: bool = False) 
             raise FileExistsError(f"{out} already holds a search; pass --resume to continue it or choose another --out")
     space = cfg.search_space()
     a = cfg.asha
+    cfg.trial.workdir = cfg.trial.workdir or os.getcwd()
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     if cfg.ray.state_save_s > 0:
         os.environ["TUNE_GLOBAL_CHECKPOINT_S"] = str(cfg.ray.state_save_s)

@@ -12,6 +12,7 @@ per trial.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -32,17 +33,20 @@ class TrainRunner:
     point's own). threads: torch threads per trial (0: the train config's setting).
     """
 
-    def __init__(self, train_config: str | Path, overrides: Sequence[str] = (), threads: int = 0):
+    def __init__(self, train_config: str | Path, overrides: Sequence[str] = (), threads: int = 0,
+                 workdir: str | Path | None = None):
         self.train_config = Path(train_config)
         self.overrides = list(overrides)
         self.threads = int(threads)
+        self.workdir = Path(workdir) if workdir else None
         if not self.train_config.is_file():
             raise ConfigError(f"trial.train_config: {self.train_config} not found")
 
     @classmethod
     def from_search_config(cls, cfg) -> "TrainRunner":
         cpus = cfg.resources.cpus_per_trial
-        return cls(cfg.trial.train_config, cfg.trial.overrides, threads=int(cpus) if cpus >= 1 else 0)
+        return cls(cfg.trial.train_config, cfg.trial.overrides, threads=int(cpus) if cpus >= 1 else 0,
+                   workdir=cfg.trial.workdir or None)
 
     def resolve(self, point_overrides: Sequence[str], report_every: int, max_steps: int, device: str | None = None):
         """The :class:`TrainConfig` of one trial."""
@@ -81,22 +85,29 @@ class TrainRunner:
         for p in space:
             for v in (p.choices if p.type == "cat" else []):
                 c = self.resolve(p.overrides(v), report_every, max_steps)
-                missing = [d for d in [*c.data.datasets, *c.data.val_datasets] if not Path(d).exists()]
+                missing = [d for d in [*c.data.datasets, *c.data.val_datasets] if not self._exists(d)]
                 if missing:
                     raise ConfigError(f"search space parameter {p.name!r} = {format_value(v)}: datasets {missing} "
                                       f"do not exist")
-        missing = [d for d in [*cfg.data.datasets, *cfg.data.val_datasets] if not Path(d).exists()]
+        missing = [d for d in [*cfg.data.datasets, *cfg.data.val_datasets] if not self._exists(d)]
         if missing:
             raise ConfigError(f"{self.train_config}: datasets {missing} do not exist")
         return extra
+
+    def _exists(self, path: str) -> bool:
+        p = Path(path)
+        return p.exists() if p.is_absolute() or self.workdir is None else (self.workdir / p).exists()
 
     def __call__(self, request) -> Iterator[tuple[int, dict[str, float]]]:
         from astrofeat.train.loop import Trainer
         from astrofeat.train.state import STATE_FILE
 
         device = "cuda" if _trial_has_gpu() else None
+        run = Path(request.checkpoint_dir).resolve()
+        if self.workdir is not None and self.workdir.is_dir():
+            # relative dataset / teacher paths mean what they mean where the search was started
+            os.chdir(self.workdir)
         cfg = self.resolve(request.overrides, request.report_every, request.max_steps, device)
-        run = Path(request.checkpoint_dir)
         seen: dict[int, dict] = {}
         trainer = Trainer(cfg, run, resume=(run / "last" / STATE_FILE).is_file(),
                           on_validation=lambda step, metrics: seen.__setitem__(step, dict(metrics)))

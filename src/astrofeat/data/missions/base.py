@@ -10,6 +10,7 @@ quaternions, ISIS focal-plane axes, kilometres, 1-based pixels) are converted in
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +125,16 @@ class MissionImage:
         img = self.distortion.undistort_image(self.camera, self.image)
         extra = dict(self.extra, undistorted=True)
         return replace(self, image=img, distortion=None, extra=extra)
+
+
+@lru_cache(maxsize=64)
+def parse_pvl(text: str):
+    """``pvl.loads(text)``, cached by content: pvl's pure-Python parser takes about a second per
+    ISIS label, and the same label is often read twice (product listing, then reading). The result
+    is shared: treat it as read-only."""
+    import pvl
+
+    return pvl.loads(text)
 
 
 def require(mapping, key: str, path: str | Path, where: str = ""):

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from astrofeat.data.missions.base import (MissionImage, MissionReadError, OpenCVDistortion, camera_axes_from_focal_plane,
-                                          flip_rows_camera, pose_from_j2000, require, unit)
+                                          flip_rows_camera, parse_pvl, pose_from_j2000, require, unit)
 from astrofeat.data.missions.spice import body_constants, parse_utc, read_text_kernel, utc_to_et
 from astrofeat.geometry import Camera, quat_normalize, quat_to_matrix, matrix_to_quat
 
@@ -40,8 +40,6 @@ _FIELD_TYPES = {"Double": ("f8", 8), "Real": ("f4", 4), "Integer": ("i4", 4), "T
 
 
 def _load_label(path: Path):
-    import pvl
-
     try:
         with open(path, "rb") as f:
             head = f.read(1 << 20)
@@ -52,7 +50,7 @@ def _load_label(path: Path):
     if m is None:
         raise MissionReadError(path, "label", "no 'End' line: the label is truncated or not an ISIS label", "truncated")
     try:
-        return pvl.loads(text[: m.end()])
+        return parse_pvl(text[: m.end()])
     except Exception as e:  # pvl raises several parse error types
         raise MissionReadError(path, "label", f"not parseable as PVL ({e})", "unreadable") from None
 

@@ -32,7 +32,7 @@ from typing import Callable
 
 import numpy as np
 
-from astrofeat.data.missions.base import MissionImage, MissionReadError, require, unit
+from astrofeat.data.missions.base import MissionImage, MissionReadError, parse_pvl, require, unit
 from astrofeat.data.missions.instruments import find_detector
 from astrofeat.data.missions.spice import (body_constants, parse_utc, radec_to_vector, read_text_kernel, rot_axis,
                                            utc_to_et)
@@ -74,14 +74,12 @@ def _text_label(path: Path) -> str:
 
 
 def load_pds3_label(path: str | Path):
-    import pvl
-
     path = Path(path)
     text = _text_label(path)
     if "PDS_VERSION_ID" not in text[:2000]:
         raise MissionReadError(path, "PDS_VERSION_ID", "missing keyword: not a PDS3 label", "missing-keyword")
     try:
-        return pvl.loads(text)
+        return parse_pvl(text)
     except Exception as e:  # pvl's several parse errors
         raise MissionReadError(path, "label", f"not parseable as PDS3 PVL ({e})", "unreadable") from None
 

@@ -1,0 +1,106 @@
+"""LAFE distillation loss (sec. III-B-2, eq. 13) with learned multitask weights (Kendall et al.).
+
+    L_LAFE = e^-w1 mean_cells ||δ_s - δ_t||²  +  2 e^-w2 mean_pixels BCE(K_s, K_t)  +  w1 + w2      (13)
+
+* Detection target ``K_t``: the product of the teacher's two R2D2 heads, repeatability x
+  reliability (``det_t * qlt_t``); a teacher without a reliability head returns ``qlt = 1``
+  (DESIGN.md), so the same code serves a DISK teacher. BCE is per pixel at input resolution.
+* Descriptor target ``δ_t``: the teacher's stride-1 descriptors **average-pooled** over each of
+  the student's ``s x s`` cells (``s = 8``) and re-normalised to unit length. Why pooling rather than
+  sampling at the cell centres: the student's coarse map is read by bilinear interpolation anywhere
+  inside a cell, so a cell value stands for the whole cell; the normalised mean is the unit vector
+  closest (in summed squared distance, i.e. maximum summed cosine) to all the teacher's descriptors
+  of the cell, whereas a centre sample is one point of a field that varies at the pixel scale and
+  would alias it. The pooled value sits at the cell centre ``s k + (s - 1) / 2`` in input pixels,
+  where the student's cell value is placed when its map is interpolated (pixel centres at integers).
+* "Sum" in eq. 13 is taken as the mean over cells (descriptors) and over pixels (detection), so
+  the loss and the learned weights do not depend on the image or batch size; with a mean, the
+  weights settle at ``w1 = log(mean descriptor error)`` and ``w2 = log(2 mean BCE)``.
+
+``w1`` and ``w2`` are ``nn.Parameter`` scalars initialised to 0; pass this module's parameters to
+the optimiser together with the student's. The teacher outputs are detached.
+"""
+from __future__ import annotations
+
+from typing import Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from astrofeat.losses.common import loss_dtype, unpack_output
+
+
+def pool_teacher_descriptors(des_t: Tensor, size: tuple[int, int]) -> Tensor:
+    """Teacher descriptors ``(B, D, H, W)`` average-pooled to the student's cells ``size = (H/s, W/s)``, unit length.
+
+    ``H`` must be ``s (H/s)`` or, when the student rounds partial cells up, ``ceil(H / s) = H/s``;
+    a partial edge cell is averaged over the pixels it holds.
+    """
+    h, w = des_t.shape[2:]
+    hs, ws = size
+    if (h, w) == (hs, ws):
+        return F.normalize(des_t, dim=1)
+    stride = max(round(h / hs), 1)
+    fits_floor = (h // stride, w // stride) == (hs, ws)
+    fits_ceil = (-(-h // stride), -(-w // stride)) == (hs, ws)
+    if not (fits_floor or fits_ceil):
+        raise ValueError(f"teacher['des'] {tuple(des_t.shape)} cannot be pooled to the student's descriptor "
+                         f"grid {size}: expected an integer stride s with H/s, W/s = {size}")
+    pooled = F.avg_pool2d(des_t, stride, stride, ceil_mode=not fits_floor)
+    return F.normalize(pooled, dim=1)
+
+
+class DistillLoss(nn.Module):
+    """Eq. 13: ``loss(student, teacher) -> (total, terms)`` with learned weights ``w1, w2``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w1 = nn.Parameter(torch.zeros(()))
+        self.w2 = nn.Parameter(torch.zeros(()))
+
+    def forward(self, student: Mapping[str, Tensor], teacher: Mapping[str, Tensor]
+                ) -> tuple[Tensor, dict[str, float]]:
+        """Total loss (scalar tensor) and its terms (floats, for logging).
+
+        Args:
+            student: ``des (B, D, H/s, W/s)`` unit descriptors, ``det (B, 1, H, W)`` in [0, 1].
+            teacher: ``des (B, D, H, W)``, ``det`` and ``qlt (B, 1, H, W)`` in [0, 1].
+
+        Terms: ``total``, ``descriptor`` (mean squared L2 distance per cell, in [0, 4]),
+        ``detection`` (mean BCE per pixel), ``w1``, ``w2``.
+        """
+        des_s, det_s = unpack_output(student, "student", ("des", "det"))
+        des_t, det_t, qlt_t = unpack_output(teacher, "teacher", ("des", "det", "qlt"))
+        if det_s.shape != det_t.shape:
+            raise ValueError(f"student['det'] {tuple(det_s.shape)} and teacher['det'] {tuple(det_t.shape)} differ: "
+                             f"both must be (B, 1, H, W) of the same image")
+        if des_s.shape[:2] != des_t.shape[:2]:
+            raise ValueError(f"student['des'] {tuple(des_s.shape)} and teacher['des'] {tuple(des_t.shape)} differ "
+                             f"in batch or descriptor size")
+
+        with torch.autocast(device_type=det_s.device.type, enabled=False):
+            target_des = pool_teacher_descriptors(loss_dtype(des_t.detach()), tuple(des_s.shape[2:]))
+            target_det = (det_t * qlt_t).detach()
+            descriptor = (loss_dtype(des_s) - target_des).pow(2).sum(1).mean()
+            detection = binary_cross_entropy(det_s, target_det).mean()
+            w1, w2 = loss_dtype(self.w1), loss_dtype(self.w2)
+            total = torch.exp(-w1) * descriptor + 2.0 * torch.exp(-w2) * detection + w1 + w2
+
+        terms = {
+            "total": float(total.detach()),
+            "descriptor": float(descriptor.detach()),
+            "detection": float(detection.detach()),
+            "w1": float(self.w1.detach()),
+            "w2": float(self.w2.detach()),
+        }
+        return total, terms
+
+
+def binary_cross_entropy(p: Tensor, target: Tensor, eps: float = 1e-6) -> Tensor:
+    """Elementwise ``-(t log p + (1 - t) log(1 - p))`` with soft targets; ``p`` clamped to ``[eps, 1 - eps]``.
+
+    Written out (not ``F.binary_cross_entropy``) so it also runs inside autocast regions.
+    """
+    p = p.clamp(eps, 1.0 - eps)
+    return -(target * torch.log(p) + (1.0 - target) * torch.log1p(-p))
