@@ -138,3 +138,33 @@ def render_frames(renderer, n: int = 5, size: int = 320, distance_m: float = 550
         texture = rng.normal(1.0, 0.08, rad.shape)
         images.append(20.0 + 3000.0 * rad / 0.1 * texture + rng.normal(0, 2.0, rad.shape))
     return images, poses, sun, cam
+
+
+def write_isis_cube(path: Path, image: np.ndarray, tile: int | None = None, override: dict | None = None,
+                    drop: tuple[str, ...] = ()) -> Path:
+    """A small attached-label ISIS cube of SignedWord ``image (H, W)`` (BandSequential, or ``Tile`` of
+    ``tile x tile`` with zero padding at the edges) with a TAGCAMS-like NaifKeywords camera.
+    ``override``: label lines ``{"Samples": "99"}`` replaced; ``drop``: label keys left out."""
+    H, W = image.shape
+    keys = {"Samples": str(W), "Lines": str(H), "Bands": "1", "Type": "SignedWord", "StartTime": "2020-03-03T21:30:31.138"}
+    keys.update(override or {})
+    fmt = "Tile" if tile else "BandSequential"
+    tiles = f"    TileSamples = {tile}\n    TileLines   = {tile}\n" if tile else ""
+    text = (f"Object = IsisCube\n  Object = Core\n    StartByte   = 4097\n    Format      = {fmt}\n{tiles}"
+            "    Group = Dimensions\n" + "".join(f"      {k} = {keys[k]}\n" for k in ("Samples", "Lines", "Bands") if k not in drop)
+            + "    End_Group\n    Group = Pixels\n" + (f"      Type = {keys['Type']}\n" if "Type" not in drop else "")
+            + "      ByteOrder = Lsb\n      Base = 0.0\n      Multiplier = 1.0\n    End_Group\n  End_Object\n"
+            "  Group = Instrument\n    InstrumentId = NAVCam\n    TargetName = Bennu\n"
+            + (f"    StartTime = {keys['StartTime']}\n" if "StartTime" not in drop else "")
+            + "  End_Group\n  Group = Kernels\n    NaifFrameCode = -64081\n  End_Group\nEnd_Object\n"
+            "Object = Label\n  Bytes = 4096\nEnd_Object\nObject = NaifKeywords\n  INS-64081_FOCAL_LENGTH = 7.64\n"
+            "  INS-64081_ITRANSS = (0.0, 454.5454545454, 0.0)\n  INS-64081_ITRANSL = (0.0, 0.0, -454.5454545454)\n"
+            "  INS-64081_TRANSX = (0.0, 0.0022, 0.0)\n  INS-64081_TRANSY = (0.0, 0.0, -0.0022)\nEnd_Object\nEnd\n")
+    data = np.asarray(image, "<i2")
+    if tile:
+        Hp, Wp = -(-H // tile) * tile, -(-W // tile) * tile
+        pad = np.zeros((Hp, Wp), "<i2")
+        pad[:H, :W] = data
+        data = pad.reshape(Hp // tile, tile, Wp // tile, tile).transpose(0, 2, 1, 3)
+    Path(path).write_bytes(text.encode().ljust(4096, b"\0") + data.tobytes())
+    return Path(path)

@@ -3,7 +3,6 @@ and compared with the source values."""
 from __future__ import annotations
 
 import sqlite3
-from pathlib import Path
 
 import cv2
 import numpy as np

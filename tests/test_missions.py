@@ -18,7 +18,7 @@ from astrofeat.data.missions.base import camera_axes_from_focal_plane
 from astrofeat.data.missions.instruments import find_detector
 from astrofeat.data.missions.spice import BODIES, read_text_kernel, tkframe_matrix
 from astrofeat.geometry import angle_between_deg, rotation_angle_deg
-from mission_samples import amica_camera, orbit_poses, write_pds3
+from mission_samples import amica_camera, orbit_poses, write_isis_cube, write_pds3
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 MISSION = SHARED / "data" / "mission"
@@ -338,24 +338,49 @@ def test_pds4_product(tmp_path):
 
 
 # ------------------------------------------------------------------------------------- bad input
-def test_truncated_isis_cube_names_file_and_keyword(tmp_path):
-    src = MISSION / "isis3_orex_tagcams/20200303T213031S138_ncm_L0-reduced.cub"
-    if not src.is_file():
-        pytest.skip(f"{src} absent")
-    bad = tmp_path / "short.cub"
-    bad.write_bytes(src.read_bytes()[:80_000])
+@pytest.mark.parametrize("tile", [None, 16])
+def test_isis_core_layouts(tmp_path, tile):
+    """BandSequential and Tile cores (padded edge tiles) read back exactly; the rows come out reversed
+    because TAGCAMS' TRANSX/TRANSY make the stored array a mirror view."""
+    img = np.random.default_rng(3).integers(-3000, 3000, (37, 45))
+    m = read_isis(write_isis_cube(tmp_path / "c.cub", img, tile=tile))
+    assert m.extra["rows_flipped"]
+    assert np.array_equal(m.image, img[::-1].astype(np.float32))
+    assert m.camera.fx == pytest.approx(7.64 * 454.5454545454)
+    assert m.pose is None  # no SPICE tables attached
+
+
+def test_isis_bad_input_names_file_and_keyword(tmp_path):
+    img = np.zeros((20, 30), np.int16)
+    good = write_isis_cube(tmp_path / "ok.cub", img).read_bytes()
+    (tmp_path / "short.cub").write_bytes(good[:4096 + 500])  # truncated core
     with pytest.raises(MissionReadError, match=r"short\.cub: Core/StartByte: .*truncated") as e:
-        read_isis(bad)
+        read_isis(tmp_path / "short.cub")
     assert e.value.reason == "truncated"
-    lab = src.read_bytes()[:65536].replace(b"Samples = 259", b"Samples = 999")
-    wrong = tmp_path / "wrong.cub"
-    wrong.write_bytes(lab + src.read_bytes()[65536:])
-    with pytest.raises(MissionReadError, match=r"wrong\.cub: (Core/StartByte|AlphaCube/BetaSamples)"):
-        read_isis(wrong)
-    nolabel = tmp_path / "nolabel.cub"
-    nolabel.write_bytes(src.read_bytes()[:65536].replace(b"    StartTime ", b"    XStartTime") + src.read_bytes()[65536:])
-    with pytest.raises(MissionReadError, match=r"nolabel\.cub: Instrument/StartTime: missing keyword"):
-        read_isis(nolabel)
+    # the label's sizes disagree with the data
+    write_isis_cube(tmp_path / "big.cub", img, override={"Lines": "200"})
+    with pytest.raises(MissionReadError, match=r"big\.cub: Core/StartByte: .*the label's sizes disagree with the data"):
+        read_isis(tmp_path / "big.cub")
+    for key, where in (("StartTime", "Instrument/StartTime"), ("Samples", "Dimensions/Samples"), ("Type", "Pixels/Type")):
+        write_isis_cube(tmp_path / f"no{key}.cub", img, drop=(key,))
+        with pytest.raises(MissionReadError, match=rf"no{key}\.cub: {where}: missing keyword"):
+            read_isis(tmp_path / f"no{key}.cub")
+    write_isis_cube(tmp_path / "type.cub", img, override={"Type": "Complex"})
+    with pytest.raises(MissionReadError, match=r"type\.cub: Pixels/Type: 'Complex' is not one of"):
+        read_isis(tmp_path / "type.cub")
+    (tmp_path / "nolabel.cub").write_bytes(b"Object = IsisCube\n  Object = Core\n")
+    with pytest.raises(MissionReadError, match=r"nolabel\.cub: label: no 'End' line"):
+        read_isis(tmp_path / "nolabel.cub")
+
+
+@needs_shared
+def test_truncated_real_cube_keeps_tables_checked(tmp_path):
+    """A real TAGCAMS cube cut inside its SPICE tables: the table named, the core still fine."""
+    src = (MISSION / "isis3_orex_tagcams/20200303T213031S138_ncm_L0-reduced.cub").read_bytes()
+    bad = tmp_path / "cut.cub"
+    bad.write_bytes(src[:166_100])  # the core ends at 166028; InstrumentPointing starts at 166029
+    with pytest.raises(MissionReadError, match=r"cut\.cub: Table InstrumentPosition/StartByte: .*truncated"):
+        read_isis(bad)
 
 
 def test_pds3_bad_input_names_file_and_keyword(tmp_path):
@@ -429,3 +454,25 @@ def test_read_mission_rejects_unknown_file(tmp_path):
     with pytest.raises(MissionReadError, match=r"notes\.txt: file: not a recognised product"):
         read_mission(f)
     shutil.rmtree(tmp_path)
+
+
+@needs_shared
+def test_tagcams_instrument_kernel_matches_cube_keywords():
+    """The TAGCAMS IK (text kernel) gives the camera the cubes' NaifKeywords carry."""
+    pool = read_text_kernel(MISSION / "isis3_tagcams_ik/orex_tagcams_addendum_v06.ti")
+    m = read_isis(MISSION / "isis3_orex_tagcams/20200303T213031S138_ncm_L0-reduced.cub")
+    from astrofeat.data.missions.isis import camera_from_kernels
+
+    cam, dist = camera_from_kernels(pool, -64081, (2592, 1944), Path("ik"))
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (3473.26, 3473.321, 1269.083, 950.747)
+    assert dist.k1 == -0.53766 and dist.p2 == 9.0875e-04
+    assert m.distortion.k1 == dist.k1 and m.distortion.p1 == -dist.p1  # p1 flips with the rows
+    assert m.camera.fx == pytest.approx(cam.fx * 259 / 2592)
+
+
+@needs_shared
+def test_label_time_matches_isd_ephemeris_time():
+    """UTC StartTime + half the exposure -> TDB reproduces the ISD's centre ephemeris time (1 ms)."""
+    m = read_isis(MISSION / "isis3_near_msi/m0155881376f3_2p_cif_dbl.pvl")
+    isd = read_isd(MISSION / "isis3_near_msi/m0155881376f3_2p_cif_dbl.isd")
+    assert abs(m.et - isd.et) < 2e-3

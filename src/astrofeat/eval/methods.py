@@ -1,7 +1,7 @@
 """Turn a ``--method`` argument into an :class:`~astrofeat.features.Extractor`.
 
 A method is a baseline name (rootsift, sift, orb, akaze), a shipped model name (``astrofeat.load``),
-a checkpoint path, or an ``.onnx`` file (the deployment stage's ``astrofeat.deploy.onnx.OnnxExtractor``,
+a checkpoint path, or an ``.onnx`` file (the deployment stage's ``astrofeat.deploy.onnx_runtime.OnnxExtractor``,
 constructed as ``OnnxExtractor(path, config=DetectConfig)``), or an Extractor object (tests, scripts).
 """
 from __future__ import annotations
@@ -36,9 +36,9 @@ def resolve_method(spec, detect: DetectConfig | None = None):
         if not Path(text).is_file():
             raise ValueError(f"method {text}: ONNX file not found")
         try:
-            from astrofeat.deploy.onnx import OnnxExtractor
+            from astrofeat.deploy.onnx_runtime import OnnxExtractor
         except ImportError as e:
-            raise ValueError(f"method {text}: ONNX extraction needs astrofeat.deploy.onnx ({e})") from None
+            raise ValueError(f"method {text}: ONNX extraction needs astrofeat.deploy.onnx_runtime ({e})") from None
         return OnnxExtractor(text, config=detect)
     from astrofeat import load
     from astrofeat.eval.detect import DenseExtractor

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from astrofeat.losses.ap import APLoss
 from astrofeat.losses.disk import DISKLoss, DISKLossConfig
-from astrofeat.losses.distill import DistillLoss
+from astrofeat.losses.distill import DistillLoss, DistillLossConfig
 from astrofeat.losses.r2d2 import R2D2Loss, R2D2LossConfig
 
-__all__ = ["APLoss", "DISKLoss", "DISKLossConfig", "DistillLoss", "R2D2Loss", "R2D2LossConfig"]
+__all__ = ["APLoss", "DISKLoss", "DISKLossConfig", "DistillLoss", "DistillLossConfig", "R2D2Loss", "R2D2LossConfig"]

@@ -17,11 +17,14 @@
   the loss and the learned weights do not depend on the image or batch size; with a mean, the
   weights settle at ``w1 = log(mean descriptor error)`` and ``w2 = log(2 mean BCE)``.
 
-``w1`` and ``w2`` are ``nn.Parameter`` scalars initialised to 0; pass this module's parameters to
-the optimiser together with the student's. The teacher outputs are detached.
+``w1`` and ``w2`` are ``nn.Parameter`` scalars (initialised to 0, as the paper's multitask
+weights); pass this module's parameters to the optimiser together with the student's. The teacher
+outputs are detached. The student's dense descriptors must be unit vectors (the model's ``des``);
+the teacher's are pooled first and normalised after, so either form serves as the teacher's.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Mapping
 
 import torch
@@ -29,6 +32,14 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from astrofeat.losses.common import loss_dtype, unpack_output
+
+
+@dataclass
+class DistillLossConfig:
+    """Initial values of eq. 13's learned weights (the loss has no other hyperparameter, sec. V-A-3)."""
+
+    w1_init: float = 0.0  # descriptor-term weight, e^-w1
+    w2_init: float = 0.0  # detection-term weight, 2 e^-w2
 
 
 def pool_teacher_descriptors(des_t: Tensor, size: tuple[int, int]) -> Tensor:
@@ -40,32 +51,39 @@ def pool_teacher_descriptors(des_t: Tensor, size: tuple[int, int]) -> Tensor:
     h, w = des_t.shape[2:]
     hs, ws = size
     if (h, w) == (hs, ws):
-        return F.normalize(des_t, dim=1)
+        return F.normalize(loss_dtype(des_t), dim=1)
     stride = max(round(h / hs), 1)
     fits_floor = (h // stride, w // stride) == (hs, ws)
     fits_ceil = (-(-h // stride), -(-w // stride)) == (hs, ws)
     if not (fits_floor or fits_ceil):
         raise ValueError(f"teacher['des'] {tuple(des_t.shape)} cannot be pooled to the student's descriptor "
                          f"grid {size}: expected an integer stride s with H/s, W/s = {size}")
+    # pool in the map's own dtype (bf16 under autocast), cast the s²-times smaller result
     pooled = F.avg_pool2d(des_t, stride, stride, ceil_mode=not fits_floor)
-    return F.normalize(pooled, dim=1)
+    return F.normalize(loss_dtype(pooled), dim=1)
 
 
 class DistillLoss(nn.Module):
-    """Eq. 13: ``loss(student, teacher) -> (total, terms)`` with learned weights ``w1, w2``."""
+    """Eq. 13: ``loss(student, teacher, step) -> (total, terms)`` with learned weights ``w1, w2``.
 
-    def __init__(self) -> None:
+    Args:
+        config: :class:`DistillLossConfig` (default: both weights start at 0).
+    """
+
+    def __init__(self, config: DistillLossConfig | None = None) -> None:
         super().__init__()
-        self.w1 = nn.Parameter(torch.zeros(()))
-        self.w2 = nn.Parameter(torch.zeros(()))
+        self.config = config if config is not None else DistillLossConfig()
+        self.w1 = nn.Parameter(torch.tensor(float(self.config.w1_init)))
+        self.w2 = nn.Parameter(torch.tensor(float(self.config.w2_init)))
 
-    def forward(self, student: Mapping[str, Tensor], teacher: Mapping[str, Tensor]
+    def forward(self, student: Mapping[str, Tensor], teacher: Mapping[str, Tensor], step: int | None = None
                 ) -> tuple[Tensor, dict[str, float]]:
         """Total loss (scalar tensor) and its terms (floats, for logging).
 
         Args:
             student: ``des (B, D, H/s, W/s)`` unit descriptors, ``det (B, 1, H, W)`` in [0, 1].
             teacher: ``des (B, D, H, W)``, ``det`` and ``qlt (B, 1, H, W)`` in [0, 1].
+            step: training step; eq. 13 has no schedule, it is accepted for the trainer's common call.
 
         Terms: ``total``, ``descriptor`` (mean squared L2 distance per cell, in [0, 4]),
         ``detection`` (mean BCE per pixel), ``w1``, ``w2``.
@@ -80,7 +98,7 @@ class DistillLoss(nn.Module):
                              f"in batch or descriptor size")
 
         with torch.autocast(device_type=det_s.device.type, enabled=False):
-            target_des = pool_teacher_descriptors(loss_dtype(des_t.detach()), tuple(des_s.shape[2:]))
+            target_des = pool_teacher_descriptors(des_t.detach(), tuple(des_s.shape[2:]))
             target_det = (det_t * qlt_t).detach()
             descriptor = (loss_dtype(des_s) - target_des).pow(2).sum(1).mean()
             detection = binary_cross_entropy(det_s, target_det).mean()

@@ -54,7 +54,7 @@ _MAX_TEMP_DIR = 46
 def trial_resources(res: ResourcesSection) -> dict[str, float]:
     """Ray resources of one trial (``CPU``, ``GPU`` and custom ones), zero entries left out."""
     need = {"CPU": float(res.cpus_per_trial), "GPU": float(res.gpus_per_trial)}
-    need.update({k: float(v) for k, v in res.custom.items()})
+    need.update({k: float(v) for k, v in (res.custom or {}).items()})
     return {k: v for k, v in need.items() if v > 0}
 
 

@@ -23,9 +23,9 @@ import math
 import os
 import socket
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, List, Mapping
 
 import numpy as np
 
@@ -41,8 +41,9 @@ class SyntheticConfig:
     relevance: parameter -> weight w_j (missing: 1). width: bump width in unit-cube units.
     peak: f at the optimum. noise: standard deviation of the per-validation noise.
     tau: learning-curve time constant in steps (0: a quarter of the trial's step budget).
-    step_seconds: wall time spent per step. fail_at_step: raise at this step (0: never) on the first
-    ``fail_attempts`` attempts of each trial, counted in files under ``fail_marker_dir``.
+    step_seconds: wall time spent per step. fail_at_step: raise at this step (0: never): the k-th
+    trial to reach it fails on its first ``fail_attempts[k]`` attempts (trials beyond the list do not
+    fail); counted in files under ``fail_marker_dir``.
     start_log: append one JSON line per runner start to this file (empty: no log).
     """
 
@@ -54,7 +55,7 @@ class SyntheticConfig:
     tau: float = 0.0
     step_seconds: float = 0.0
     fail_at_step: int = 0
-    fail_attempts: int = 1
+    fail_attempts: List[int] = field(default_factory=lambda: [1])
     fail_marker_dir: str = ""
     start_log: str = ""
 
@@ -74,6 +75,8 @@ class SyntheticConfig:
                 raise ValueError(f"{where}.relevance.{name}: must be a number >= 0, got {value!r}")
         if self.width <= 0 or self.noise < 0 or self.tau < 0 or self.step_seconds < 0:
             raise ValueError(f"{where}: need width > 0 and noise, tau, step_seconds >= 0")
+        if any(n < 0 for n in self.fail_attempts):
+            raise ValueError(f"{where}.fail_attempts: counts must be >= 0, got {self.fail_attempts}")
         if self.fail_at_step and not self.fail_marker_dir:
             raise ValueError(f"{where}.fail_marker_dir: needed to count failed attempts when fail_at_step is set")
         return self
@@ -140,9 +143,22 @@ class SyntheticRunner:
     def _should_fail(self, key: str) -> bool:
         d = Path(self.cfg.fail_marker_dir)
         d.mkdir(parents=True, exist_ok=True)
+        slot_file = d / f"{key}.slot"
+        if slot_file.is_file():
+            slot = int(slot_file.read_text())
+        else:
+            for slot in range(len(self.cfg.fail_attempts)):
+                try:  # claim the k-th failure slot atomically (trials run in parallel)
+                    os.close(os.open(d / f"slot-{slot}", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+                    break
+                except FileExistsError:
+                    continue
+            else:
+                return False
+            atomic_write_text(slot_file, str(slot))
         marker = d / f"{key}.failures"
         n = int(marker.read_text()) if marker.is_file() else 0
-        if n >= self.cfg.fail_attempts:
+        if n >= self.cfg.fail_attempts[slot]:
             return False
         atomic_write_text(marker, str(n + 1))
         return True

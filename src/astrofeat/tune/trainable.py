@@ -26,6 +26,16 @@ def budget_overrides(report_every: int, max_steps: int) -> list[str]:
             f"train.checkpoint_every={report_every}", "runtime.progress=false"]
 
 
+def probe_points(space: SearchSpace) -> list[dict]:
+    """A few points that together take every parameter to both ends of its range and to every choice
+    (and the initial lows): enough to check that the space fits a train config."""
+    n = max([2] + [len(p.choices) for p in space if p.type == "cat"])
+    points = [{p.name: (p.choices[k % len(p.choices)] if p.type == "cat" else p.coerce(p.range[k % 2]))
+               for p in space} for k in range(n)]
+    points.append({p.name: p.coerce(p.initial[0]) for p in space})
+    return points
+
+
 class TrainRunner:
     """:class:`astrofeat.tune.trial.TrialRunner` that trains with :mod:`astrofeat.train`.
 
@@ -63,14 +73,18 @@ class TrainRunner:
     def prepare(self, space: SearchSpace, out: Path, report_every: int, max_steps: int) -> list[str]:
         """Check the space against the train config; render a ``data.render`` world once into
         ``out/data``. Returns overrides to add to every trial (``data.datasets=[...]``)."""
-        for p in space:
-            values = p.choices if p.type == "cat" else [p.initial[0], p.range[0], p.range[1]]
-            for v in values:
-                try:
-                    self.resolve(p.overrides(v), report_every, max_steps)
-                except (ConfigError, ValueError) as e:
-                    raise ConfigError(f"search space parameter {p.name!r} = {format_value(v)} "
-                                      f"(overrides {p.overrides(v)}) does not fit {self.train_config}: {e}") from None
+        for point in probe_points(space):
+            try:
+                self.resolve(space.overrides(point), report_every, max_steps)
+            except (ConfigError, ValueError):
+                for p in space:  # name the parameter that does not fit
+                    try:
+                        self.resolve(p.overrides(point[p.name]), report_every, max_steps)
+                    except (ConfigError, ValueError) as e:
+                        raise ConfigError(f"search space parameter {p.name!r} = {format_value(point[p.name])} "
+                                          f"(overrides {p.overrides(point[p.name])}) does not fit "
+                                          f"{self.train_config}: {e}") from None
+                raise
         extra: list[str] = []
         cfg = self.resolve([], report_every, max_steps)
         if not cfg.data.datasets and cfg.data.render is not None:
@@ -131,4 +145,4 @@ def _trial_has_gpu() -> bool:
         return False
 
 
-__all__ = ["TrainRunner", "budget_overrides"]
+__all__ = ["TrainRunner", "budget_overrides", "probe_points"]

@@ -96,8 +96,10 @@ def moller_trumbore(origins: np.ndarray, directions: np.ndarray, v0: np.ndarray,
     """Ray–triangle intersection in float64: ``origins``, ``directions`` ``(N, 3)`` or ``(3,)``,
     triangle corners ``(N, 3)``. Returns ``t, u, v`` ``(N,)`` with hit ``o + t d`` and barycentrics
     ``(1 - u - v, u, v)``; ``t`` is NaN where the ray is parallel to the triangle's plane."""
-    e1 = v1 - v0
-    e2 = v2 - v0
+    return _moller_trumbore_edges(origins, directions, v0, v1 - v0, v2 - v0)
+
+
+def _moller_trumbore_edges(origins, directions, v0, e1, e2):
     p = np.cross(directions, e2)
     det = np.einsum("ij,ij->i", e1, p)
     tvec = origins - v0
@@ -107,7 +109,8 @@ def moller_trumbore(origins: np.ndarray, directions: np.ndarray, v0: np.ndarray,
         u = np.einsum("ij,ij->i", tvec, p) * inv
         v = np.einsum("ij,ij->i", np.broadcast_to(directions, q.shape), q) * inv
         t = np.einsum("ij,ij->i", e2, q) * inv
-    scale = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+    # parallel ray: |det| = |e1 . (d x e2)| vanishes relative to |e1| |e2|
+    scale = np.sqrt(np.einsum("ij,ij->i", e1, e1) * np.einsum("ij,ij->i", e2, e2))
     t[np.abs(det) <= 1e-14 * scale] = np.nan
     return t, u, v
 
@@ -127,6 +130,12 @@ class Renderer:
         self.faces = np.asarray(mesh.faces, dtype=np.int64)
         self.vertex_normals = np.asarray(mesh.vertex_normals, dtype=np.float64)
         self.face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
+        # per-face corner data, gathered once: Möller–Trumbore edges and corner normals
+        corners = self.vertices[self.faces]
+        self._v0 = np.ascontiguousarray(corners[:, 0])
+        self._e1 = np.ascontiguousarray(corners[:, 1] - corners[:, 0])
+        self._e2 = np.ascontiguousarray(corners[:, 2] - corners[:, 0])
+        self._corner_normals = self.vertex_normals[self.faces]
         if albedo is not None:
             albedo = np.asarray(albedo, dtype=np.float64)
             if albedo.shape != (len(self.vertices),):
@@ -183,15 +192,18 @@ class Renderer:
         v = np.full(n, np.nan)
         hit = np.flatnonzero(face >= 0)
         if len(hit):
-            tri = self.faces[face[hit]]
             o = origins if origins.ndim == 1 else origins[hit]
-            th, uh, vh = moller_trumbore(o, directions[hit], self.vertices[tri[:, 0]],
-                                         self.vertices[tri[:, 1]], self.vertices[tri[:, 2]])
+            th, uh, vh = self.intersect_faces(o, directions[hit], face[hit])
             bad = ~(th > 0)
             face[hit[bad]] = -1
             t[hit], u[hit], v[hit] = th, uh, vh
             t[hit[bad]] = np.nan
         return face, t, u, v
+
+    def intersect_faces(self, origins: np.ndarray, directions: np.ndarray, faces: np.ndarray):
+        """Float64 Möller–Trumbore of rays ``(N, 3)`` (origins may be one point) with the given faces
+        ``(N,)``: ``t, u, v`` as :func:`moller_trumbore`."""
+        return _moller_trumbore_edges(origins, directions, self._v0[faces], self._e1[faces], self._e2[faces])
 
     def occluded(self, points: np.ndarray, faces: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """``(N,)`` bool: does the mesh block the ray from each surface point ``(N, 3)`` (on face
@@ -224,9 +236,7 @@ class Renderer:
         # another face first: visible only if that hit is at the point itself (a shared edge)
         other = np.flatnonzero(front & (hit_face != faces) & (hit_face >= 0))
         if len(other):
-            tri = self.faces[hit_face[other]]
-            t, _, _ = moller_trumbore(viewpoint, d[other], self.vertices[tri[:, 0]], self.vertices[tri[:, 1]],
-                                      self.vertices[tri[:, 2]])
+            t, _, _ = self.intersect_faces(viewpoint, d[other], hit_face[other])
             out[other] = np.abs(t - dist[other]) <= self.offset
         return out
 
@@ -292,9 +302,8 @@ class Renderer:
             b1 = np.clip(uh, 0.0, 1.0)
             b2 = np.clip(vh, 0.0, 1.0 - b1)
             b0 = 1.0 - b1 - b2
-            n = (b0[:, None] * self.vertex_normals[tri[:, 0]] + b1[:, None] * self.vertex_normals[tri[:, 1]]
-                 + b2[:, None] * self.vertex_normals[tri[:, 2]])
-            n /= np.linalg.norm(n, axis=1, keepdims=True)
+            n = np.einsum("ni,nij->nj", np.stack([b0, b1, b2], axis=1), self._corner_normals[fh])
+            n /= np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
             normal[hit] = n
             to_cam = -d_body[hit]
             mu0 = n @ sun

@@ -132,9 +132,13 @@ def parse_pvl(text: str):
     """``pvl.loads(text)``, cached by content: pvl's pure-Python parser takes about a second per
     ISIS label, and the same label is often read twice (product listing, then reading). The result
     is shared: treat it as read-only."""
+    import warnings
+
     import pvl
 
-    return pvl.loads(text)
+    with warnings.catch_warnings():  # pvl warns about its own deprecated Units class while parsing
+        warnings.simplefilter("ignore", PendingDeprecationWarning)
+        return pvl.loads(text)
 
 
 def require(mapping, key: str, path: str | Path, where: str = ""):

@@ -31,8 +31,8 @@ import numpy as np
 
 from astrofeat.data.missions.base import (MissionImage, MissionReadError, OpenCVDistortion, camera_axes_from_focal_plane,
                                           flip_rows_camera, parse_pvl, pose_from_j2000, require, unit)
-from astrofeat.data.missions.spice import body_constants, parse_utc, read_text_kernel, utc_to_et
-from astrofeat.geometry import Camera, quat_normalize, quat_to_matrix, matrix_to_quat
+from astrofeat.data.missions.spice import parse_utc, read_text_kernel, utc_to_et
+from astrofeat.geometry import Camera, quat_normalize, quat_to_matrix
 
 _PIXEL_TYPES = {"UnsignedByte": "u1", "SignedWord": "i2", "UnsignedWord": "u2", "SignedInteger": "i4",
                 "Real": "f4", "Double": "f8"}
@@ -306,7 +306,7 @@ def read_isis(path: str | Path, kernels: list[str | Path] | None = None, isd: st
     cam_from_inst, flipped = camera_axes_from_focal_plane(transx, transy)
 
     image = None
-    attached = str(label.get("Label", {}).get("Bytes", "")) != "" and path.suffix.lower() == ".cub"
+    attached = path.suffix.lower() == ".cub"  # a detached label (.lbl, .pvl) describes a cube not at hand
     if attached:
         image = read_isis_core(path, label)
 
@@ -325,7 +325,7 @@ def read_isis(path: str | Path, kernels: list[str | Path] | None = None, isd: st
         pos = _position_table(cols["InstrumentPosition"], et)
         pose = pose_from_j2000(cam_from_inst @ inst_from_j2000, body_from_j2000, pos)
         if "SunPosition" in cols:
-            sun = body_from_j2000 @ (_position_table(cols["SunPosition"], et) - pos * 0)
+            sun = body_from_j2000 @ _position_table(cols["SunPosition"], et)  # body centre -> Sun
         frames = tables["InstrumentPointing"].get("TimeDependentFrames")
         if frames is not None and int(list(frames)[0]) != code and "ConstantRotation" not in tables["InstrumentPointing"]:
             notes.append(f"InstrumentPointing ends in frame {list(frames)[0]}, not the instrument {code}; taken as the "

@@ -1,0 +1,72 @@
+"""``astrofeat demo``: the main job, offline, on the embedded synthetic world.
+
+1. Render a small held-out set of image pairs (procedural bodies whose seeds no shipped model was trained
+   on; same-Sun, easy-light and eq. 17 light changes), validate it and print its summary and contact sheet.
+2. Evaluate every shipped model and RootSIFT on it (``astrofeat evaluate``) and print the summary table
+   and the path of the HTML report.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+# Body seeds of the held-out set: training configs use seeds below 100 (configs/*.yaml).
+HELDOUT_BODY_SEEDS = [9001, 9002, 9003]
+
+
+def shipped_models() -> list[str]:
+    """Names of the models whose weights ship with the package."""
+    from astrofeat.models.registry import META_FILE, SHIPPED_DIR, WEIGHTS_FILE
+
+    if not SHIPPED_DIR.is_dir():
+        return []
+    return sorted(d.name for d in SHIPPED_DIR.iterdir()
+                  if (d / WEIGHTS_FILE).is_file() and (d / META_FILE).is_file())
+
+
+def demo_cmd(
+    out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="output folder"),
+    pairs: int = typer.Option(12, help="pairs in the held-out set"),
+    size: int = typer.Option(512, help="image size, pixels"),
+    seed: int = typer.Option(7, help="master seed of the held-out render"),
+    evaluate: bool = typer.Option(True, "--evaluate/--no-evaluate", help="evaluate shipped models and RootSIFT"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+) -> None:
+    """Render a held-out set, validate it, evaluate every shipped model and RootSIFT, print the table."""
+    from astrofeat.data.format import summary, validate
+    from astrofeat.world.job import RenderConfig, render_dataset
+
+    data = out / "heldout"
+    cfg = RenderConfig(pairs=pairs, size=size, seed=seed, body="procedural", body_seeds=HELDOUT_BODY_SEEDS,
+                       light="mix:same=0.34,easy=0.33,eq17=0.33", split_val=0.0, progress=progress)
+    typer.echo(f"[1/3] rendering {pairs} held-out pairs of {size}^2 into {data}", err=True)
+    render_dataset(data, cfg)
+    problems = validate(data)
+    if problems:
+        for p in problems:
+            typer.echo(p, err=True)
+        raise typer.Exit(1)
+    s = summary(data)
+    typer.echo(f"[2/3] dataset {data}: valid")
+    for k in ("images", "pairs", "bodies", "view_change_deg", "correspondences_median"):
+        typer.echo(f"{k:>24}: {s[k]}")
+    typer.echo(f"{'contact sheet':>24}: {data / 'contact_sheet.png'}")
+    if not evaluate:
+        return
+
+    from astrofeat.config import load_config
+    from astrofeat.eval.config import EvalConfig
+    from astrofeat.eval.run import evaluate as run_evaluate
+
+    methods = [*shipped_models(), "rootsift"]
+    typer.echo(f"[3/3] evaluating {', '.join(methods)}", err=True)
+    ecfg = load_config(EvalConfig, None, ["split=null", f"progress={str(progress).lower()}"])
+    result = run_evaluate(data, methods, out / "evaluation", ecfg, echo=lambda m: typer.echo(m, err=True))
+    typer.echo(result.summary_md.read_text().split("\n## All metrics")[0].rstrip())
+    typer.echo(f"\nper-pair results: {result.csv}")
+    typer.echo(f"report: {result.report}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("demo")(demo_cmd)

@@ -1,0 +1,125 @@
+"""``astrofeat export``: a network to an ONNX file, fp32 or int8, with its facts as metadata.
+
+The graph itself comes from :func:`astrofeat.deploy.onnx_export.export_onnx` (outputs ``des``,
+``det``, ``qlt``; dynamic batch, H, W). This module adds the ``astrofeat.*`` metadata an
+:class:`~astrofeat.deploy.onnx_runtime.OnnxExtractor` reads (architecture, descriptor stride, input
+size multiple, descriptor dimension, precision, where the weights came from) and, with ``int8``,
+quantises the graph (:mod:`astrofeat.deploy.quantize`).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from astrofeat.deploy.onnx_runtime import META_PREFIX
+
+
+@dataclass
+class ExportResult:
+    path: Path
+    architecture: str
+    precision: str
+    exporter: str
+    metadata: dict
+    quantization: dict = field(default_factory=dict)
+    fidelity: dict = field(default_factory=dict)
+
+
+def model_metadata(model, source: str) -> dict[str, str]:
+    """The ``astrofeat.*`` facts of a :class:`~astrofeat.models.base.DenseFeatureNet` (string values)."""
+    import astrofeat
+
+    meta = getattr(model, "checkpoint_meta", None) or {}
+    return {"architecture": getattr(model, "arch_name", "") or type(model).__name__,
+            "stride": str(int(model.stride)), "size_multiple": str(int(model.size_multiple)),
+            "descriptor_dim": str(int(model.descriptor_dim)), "precision": "fp32", "source": source,
+            "weights_sha256": str(meta.get("weights_sha256", "")),
+            "config": json.dumps(_config_dict(model), sort_keys=True), "astrofeat_version": astrofeat.__version__}
+
+
+def _config_dict(model) -> dict:
+    from dataclasses import asdict, is_dataclass
+
+    cfg = getattr(model, "config", None)
+    return asdict(cfg) if is_dataclass(cfg) else {}
+
+
+def write_metadata(path: str | Path, metadata: dict[str, str]) -> None:
+    """Set ``astrofeat.<key>`` metadata properties of the ONNX file ``path`` (in place, atomically)."""
+    import onnx
+
+    path = Path(path)
+    graph = onnx.load(str(path))
+    keep = [p for p in graph.metadata_props if not p.key.startswith(META_PREFIX)]
+    del graph.metadata_props[:]
+    graph.metadata_props.extend(keep)
+    for k, v in metadata.items():
+        graph.metadata_props.add(key=META_PREFIX + k, value=str(v))
+    tmp = path.with_name(f".{path.name}.tmp")
+    onnx.save(graph, str(tmp))
+    tmp.replace(path)
+
+
+def load_network(spec, random_init: bool = False):
+    """(model, source) for a shipped name, a checkpoint path or an ``nn.Module``; ``random_init``
+    builds the named architecture with fresh random weights (timings only: its features mean nothing)."""
+    from astrofeat import load
+    from astrofeat.models import build
+
+    if not isinstance(spec, (str, Path)):
+        return spec.eval(), f"in-memory {type(spec).__name__}"
+    if random_init:
+        return build(str(spec)).eval(), f"{spec} (random initialisation, untrained)"
+    model = load(spec)
+    return model, str(spec)
+
+
+def export_model(spec, out: str | Path, int8: bool = False, calibration: str | Path | None = None,
+                 calibration_images: int = 32, calibration_size: int | None = 512, calibration_method: str = "minmax",
+                 per_channel: bool = True, random_init: bool = False, opset: int = 18, seed: int = 0) -> ExportResult:
+    """Export network ``spec`` to ``out`` (.onnx): fp32, or with ``int8`` statically quantised on
+    ``calibration_images`` images drawn from ``calibration`` (a pair dataset, folder, list or glob).
+
+    For int8 the result also holds the int8-vs-fp32 fidelity on those calibration images
+    (:func:`astrofeat.deploy.quantize.compare_precisions`).
+    """
+    from astrofeat.deploy.onnx_export import export_onnx
+
+    out = Path(out)
+    if out.suffix.lower() != ".onnx":
+        raise ValueError(f"--out {out}: the file name must end in .onnx")
+    if int8 and calibration is None:
+        raise ValueError("--int8 needs --calibration DATASET (a pair dataset, image folder, list or glob)")
+    images = []
+    if int8:
+        from astrofeat.deploy.inputs import image_source
+        from astrofeat.deploy.quantize import pick
+
+        images = pick(image_source(calibration), calibration_images, seed)
+    model, source = load_network(spec, random_init)
+    meta = model_metadata(model, source)
+    work = Path(tempfile.mkdtemp(prefix="astrofeat_export_"))
+    try:
+        fp32 = work / "fp32.onnx"
+        exporter = export_onnx(model, fp32, opset=opset)
+        write_metadata(fp32, meta)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if not int8:
+            shutil.move(str(fp32), out)
+            return ExportResult(out, meta["architecture"], "fp32", exporter, meta)
+        from astrofeat.deploy.quantize import compare_precisions, quantize_int8
+
+        q8 = work / "int8.onnx"
+        summary = quantize_int8(fp32, q8, images, calibration_size, per_channel, calibration_method)
+        meta = {**meta, "precision": "int8", "calibration": json.dumps(
+            {"source": str(calibration), "images": summary["calibration_images"], "size": calibration_size,
+             "method": calibration_method, "per_channel": per_channel})}
+        write_metadata(q8, meta)
+        fidelity = compare_precisions(fp32, q8, images[:8], calibration_size)
+        shutil.move(str(q8), out)
+        return ExportResult(out, meta["architecture"], "int8", exporter, meta, summary, fidelity)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)

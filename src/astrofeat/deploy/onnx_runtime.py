@@ -1,0 +1,137 @@
+"""Sparse features from an exported network with ONNX Runtime (sec. V-C: LAFE on board).
+
+:class:`OnnxExtractor` is the torch :class:`~astrofeat.eval.detect.DenseExtractor` with the network
+replaced by an ONNX Runtime session: only :meth:`OnnxExtractor.dense_maps` differs, so pyramid,
+resizing, NMS, top-N and descriptor sampling are the same code on both paths. Nothing here imports
+torch, so an extraction process holds only ONNX Runtime, numpy, scipy and OpenCV in memory.
+
+An ONNX file written by ``astrofeat export`` carries its network's facts as metadata
+(:data:`META_PREFIX` keys: architecture, stride, size_multiple, descriptor_dim, precision, source).
+A file without them (exported by other means) still works: the descriptor stride is measured by
+running the graph once on a 64 x 64 image, and H, W are rounded to multiples of 8 (DESIGN.md).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+
+from astrofeat.eval.config import DetectConfig
+from astrofeat.eval.detect import DenseExtractor
+
+META_PREFIX = "astrofeat."
+OUTPUT_NAMES = ("des", "det", "qlt")  # the graph contract (deploy.onnx_export.OUTPUT_NAMES)
+DEFAULT_SIZE_MULTIPLE = 8
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def all_threads() -> int:
+    """CPU cores this process may run on (its affinity mask, else ``os.cpu_count()``)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def make_session(path: str | Path, threads: int | None = None):
+    """An ONNX Runtime CPU session for ``path`` with ``threads`` intra-op threads (None or 0: all cores).
+
+    One inter-op thread and sequential execution: the graphs are chains, and a second pool would only
+    compete with the first for the same cores.
+    """
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads or 0)
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3  # warnings about unused initialisers etc. are noise for users
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # noqa: BLE001 - ORT raises its own exception types for bad files
+        raise ValueError(f"{path}: ONNX Runtime cannot load this file ({type(e).__name__}: {e})") from None
+
+
+def read_onnx_metadata(session) -> dict[str, str]:
+    """The ``astrofeat.*`` metadata of a session's model, prefix removed (empty if none)."""
+    props = session.get_modelmeta().custom_metadata_map or {}
+    return {k[len(META_PREFIX):]: v for k, v in props.items() if k.startswith(META_PREFIX)}
+
+
+class OnnxExtractor(DenseExtractor):
+    """:class:`~astrofeat.features.Extractor` running an exported network with ONNX Runtime.
+
+    path:    an ONNX file whose graph takes ``image (B, 1, H, W)`` float32 in [0, 1] and returns
+             ``des (B, D, H/s, W/s)``, ``det (B, 1, H, W)``, ``qlt (B, 1, H, W)`` (``astrofeat export``).
+    config:  detection settings (NMS, budget, pyramid), the same as for the torch path.
+    threads: ONNX Runtime ``intra_op_num_threads``; None or 0 = all cores. Does not change the output.
+    name:    table name; default the file's stem.
+    """
+
+    def __init__(self, path: str | Path, config: DetectConfig | None = None, threads: int | None = None,
+                 name: str | None = None):
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: ONNX file not found")
+        self.path = path
+        self.threads = threads
+        self.session = make_session(path, threads)
+        inputs = self.session.get_inputs()
+        if len(inputs) != 1 or len(inputs[0].shape) != 4:
+            raise ValueError(f"{path}: expected one input (B, 1, H, W), got "
+                             f"{[(i.name, i.shape) for i in inputs]}")
+        self.input_name = inputs[0].name
+        outputs = [o.name for o in self.session.get_outputs()]
+        missing = [k for k in OUTPUT_NAMES if k not in outputs]
+        if missing:
+            raise ValueError(f"{path}: graph outputs {outputs} lack {missing} (expected des, det, qlt)")
+        self.metadata = read_onnx_metadata(self.session)
+        size_multiple = int(self.metadata.get("size_multiple", DEFAULT_SIZE_MULTIPLE))
+        stride = int(self.metadata["stride"]) if "stride" in self.metadata else self._measure_stride()
+        super().__init__(model=None, config=config, name=name or path.stem, stride=stride,
+                         size_multiple=size_multiple, fingerprint=file_sha256(path))
+        self.precision = self.metadata.get("precision") or ("int8" if self._has_quantize_nodes() else "fp32")
+
+    def _measure_stride(self) -> int:
+        side = 64
+        maps = self._run(np.zeros((side, side), np.float32))
+        hs = maps["des"].shape[-2]
+        if hs < 1 or side % hs:
+            raise ValueError(f"{self.path}: des height {hs} for a {side}x{side} input is not {side}/stride")
+        return side // hs
+
+    def _has_quantize_nodes(self) -> bool:
+        import onnx
+
+        graph = onnx.load(str(self.path), load_external_data=False).graph
+        return any(n.op_type in ("QuantizeLinear", "QLinearConv", "ConvInteger") for n in graph.node)
+
+    def config(self) -> dict:
+        cfg = super().config()
+        cfg.update(model="onnx", onnx_sha256=cfg.pop("weights_sha256"), precision=self.precision,
+                   architecture=self.metadata.get("architecture", ""))
+        return cfg
+
+    def _run(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        x = np.ascontiguousarray(image, np.float32)[None, None]
+        out = self.session.run(list(OUTPUT_NAMES), {self.input_name: x})
+        return dict(zip(OUTPUT_NAMES, out))
+
+    def dense_maps(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        """Network maps of one (H, W) float32 image (sides multiples of ``size_multiple``):
+        ``des (D, H/s, W/s)``, ``det (H, W)``, ``qlt (H, W)``."""
+        out = self._run(image)
+        return {"des": out["des"][0], "det": out["det"][0, 0], "qlt": out["qlt"][0, 0]}
+
+    def __repr__(self) -> str:
+        return f"OnnxExtractor({str(self.path)!r}, threads={self.threads}, precision={self.precision!r})"

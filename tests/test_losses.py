@@ -1,0 +1,451 @@
+"""Training losses on hand-made cases: AP, R2D2 (eq. 2-6), DISK (eq. 7-12), distillation (eq. 13)."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch.autograd import gradcheck
+
+from astrofeat.config import load_config
+from astrofeat.losses import APLoss, DISKLoss, DISKLossConfig, DistillLoss, R2D2Loss, R2D2LossConfig
+from astrofeat.losses.ap import exact_average_precision
+from astrofeat.losses.common import flow_targets, gathered_cosine, ring_offsets
+from astrofeat.losses.disk import (det_cells, detection_log_probability, match_log_probability, match_rewards,
+                                   reinforce_loss, sample_proposals)
+from astrofeat.losses.distill import pool_teacher_descriptors
+from astrofeat.losses.r2d2 import cosim_loss, peaky_loss, sample_queries, warp_repeatability
+
+torch.set_num_threads(min(2, torch.get_num_threads()))
+
+
+def identity_flow(b: int, h: int, w: int, shift: tuple[float, float] = (0.0, 0.0),
+                  dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype), torch.arange(w, dtype=dtype), indexing="ij")
+    return torch.stack((xs + shift[0], ys + shift[1]), dim=-1)[None].repeat(b, 1, 1, 1)
+
+
+def unit_map(b: int, d: int, h: int, w: int, seed: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return F.normalize(torch.randn(b, d, h, w, generator=g, dtype=dtype), dim=1)
+
+
+# ---------------------------------------------------------------- AP ---------------------------------------------
+
+def test_ap_is_one_for_a_perfect_ranking_and_drops_when_swapped():
+    ap = APLoss(nq=20, min=0.0, max=1.0)
+    sim = torch.tensor([[0.95, 0.90, 0.40, 0.30, 0.10]])
+    perfect = torch.tensor([[1.0, 1.0, 0.0, 0.0, 0.0]])
+    swapped = torch.tensor([[1.0, 0.0, 1.0, 0.0, 0.0]])  # second positive below a negative
+    assert ap(sim, perfect).item() == pytest.approx(1.0, abs=1e-6)
+    assert ap(sim, swapped).item() < 0.9
+    # one positive per query through the closed form
+    assert ap.single_positive(sim[:, 0], sim[:, 2:]).item() == pytest.approx(1.0, abs=1e-6)
+    # on bin centres (nq = 11, Δ = 0.1) the rank-3 positive has AP exactly 1/3
+    on_centres = torch.tensor([[0.4, 0.9, 0.8, 0.3, 0.1]])
+    assert APLoss(nq=11).single_positive(on_centres[:, 0], on_centres[:, 1:]).item() == pytest.approx(1 / 3, abs=1e-6)
+
+
+def test_ap_matches_hand_computed_value():
+    sim = torch.tensor([[0.9, 0.8, 0.7, 0.6]])
+    labels = torch.tensor([[1.0, 0.0, 1.0, 0.0]])
+    hand = (1 / 1 + 2 / 3) / 2  # precision at the two positives' ranks
+    assert exact_average_precision(sim, labels).item() == pytest.approx(hand)
+    # similarities on bin centres (Δ = 0.1): quantisation is exact
+    assert APLoss(nq=11)(sim, labels).item() == pytest.approx(hand, abs=1e-6)
+    # default bins (Δ = 1/19): within the quantisation tolerance
+    assert APLoss(nq=20)(sim, labels).item() == pytest.approx(hand, abs=0.03)
+
+
+def test_ap_valid_mask_equals_dropping_the_entries_and_closed_form_equals_histogram():
+    g = torch.Generator().manual_seed(0)
+    ap = APLoss(nq=20)
+    sim = torch.rand(64, 40, generator=g, dtype=torch.float64) * 1.4 - 0.3
+    labels = torch.zeros_like(sim)
+    labels[:, 0] = 1
+    valid = torch.rand(64, 40, generator=g) > 0.3
+    valid[:, 0] = True
+    row = 5
+    keep = valid[row]
+    dropped = ap(sim[row:row + 1, keep], labels[row:row + 1, keep])
+    assert ap(sim, labels, valid)[row].item() == pytest.approx(dropped.item(), abs=1e-12)
+    closed = ap.single_positive(sim[:, 0], sim[:, 1:], valid[:, 1:])
+    torch.testing.assert_close(closed, ap(sim, labels, valid), atol=1e-12, rtol=0)
+
+
+def test_ap_counts_from_matrix_product_match_explicit_counts_with_gradients():
+    g = torch.Generator().manual_seed(1)
+    ap = APLoss(nq=20)
+    q = F.normalize(torch.randn(9, 5, generator=g, dtype=torch.float64), dim=1).requires_grad_()
+    d = F.normalize(torch.randn(13, 5, generator=g, dtype=torch.float64), dim=1).requires_grad_()
+    pos = torch.rand(9, generator=g, dtype=torch.float64)
+    pos[0] = -0.5  # a positive in the open lowest bin
+    lower, _ = ap.positive_bins(pos)
+    explicit = ap.cumulative_counts(q @ d.T, lower)
+    fused = ap.counts_from_product(q, d, lower, chunk_elements=26)  # several chunks
+    torch.testing.assert_close(fused, explicit, atol=1e-12, rtol=0)
+    w = torch.randn(9, 2, generator=g, dtype=torch.float64)
+    g_explicit = torch.autograd.grad((explicit * w).sum(), (q, d))
+    g_fused = torch.autograd.grad((fused * w).sum(), (q, d))
+    for a, b in zip(g_explicit, g_fused):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    assert gradcheck(lambda q_, d_: ap.counts_from_product(q_, d_, lower, chunk_elements=26), (q, d))
+
+
+def test_ap_gradcheck():
+    g = torch.Generator().manual_seed(2)
+    sim = (torch.rand(4, 7, generator=g, dtype=torch.float64) * 1.2 - 0.1).requires_grad_()
+    labels = (torch.rand(4, 7, generator=g) > 0.6).double()
+    labels[:, 0] = 1
+    ap = APLoss(nq=10)
+    assert gradcheck(lambda s: ap(s, labels), (sim,))
+    assert gradcheck(lambda s: ap.single_positive(s[:, 0], s[:, 1:]), (sim,))
+
+
+def test_ap_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="nq"):
+        APLoss(nq=1)
+    with pytest.raises(ValueError, match="max"):
+        APLoss(min=1.0, max=0.0)
+    with pytest.raises(ValueError, match="labels shape"):
+        APLoss()(torch.zeros(2, 3), torch.zeros(2, 4))
+
+
+# ---------------------------------------------------------------- R2D2 -------------------------------------------
+
+def test_cosim_is_minus_one_for_identical_patches():
+    rep = torch.rand(2, 1, 30, 30, generator=torch.Generator().manual_seed(3))
+    flow = identity_flow(2, 30, 30)
+    assert cosim_loss(rep, warp_repeatability(rep.clone(), flow), 21).item() == pytest.approx(-1.0, abs=1e-5)
+    # a scaled copy has the same cosine similarity
+    assert cosim_loss(rep, warp_repeatability(0.5 * rep, flow), 21).item() == pytest.approx(-1.0, abs=1e-5)
+    # unrelated maps are less similar
+    other = torch.rand(2, 1, 30, 30, generator=torch.Generator().manual_seed(4))
+    assert cosim_loss(rep, warp_repeatability(other, flow), 21).item() > -0.9
+
+
+def test_warp_takes_bottom_right_value_where_there_is_no_correspondence():
+    rep2 = torch.arange(20.0).view(1, 1, 4, 5)
+    flow = identity_flow(1, 4, 5)
+    flow[0, 0, 0] = float("nan")  # no correspondence
+    flow[0, 1, 1] = torch.tensor([7.0, 1.0])  # off image 2
+    flow[0, 2, 2] = torch.tensor([1.5, 0.0])  # sub-pixel: bilinear
+    warped = warp_repeatability(rep2, flow)[0, 0]
+    assert warped[0, 0].item() == rep2[0, 0, -1, -1].item()
+    assert warped[1, 1].item() == rep2[0, 0, -1, -1].item()
+    assert warped[2, 2].item() == pytest.approx(1.5)
+    assert warped[3, 4].item() == rep2[0, 0, 3, 4].item()
+
+
+def test_peaky_is_zero_on_a_constant_map_and_near_minus_one_for_one_peak_per_window():
+    n = 21
+    assert peaky_loss(torch.full((2, 1, 50, 50), 0.3), n).item() == pytest.approx(0.0, abs=1e-7)
+    lattice = torch.zeros(1, 1, 3 * n, 3 * n)
+    lattice[..., ::n, ::n] = 1.0  # every n x n window holds exactly one peak
+    assert peaky_loss(lattice, n).item() == pytest.approx(-(1 - 1 / n ** 2), abs=1e-6)
+
+
+def test_kappa_warms_up_linearly_and_weights_follow_eq3():
+    cfg = R2D2LossConfig()
+    assert cfg.kappa_at(0) == 0.0
+    assert cfg.kappa_at(750) == pytest.approx(cfg.kappa / 2)
+    assert cfg.kappa_at(10_000) == cfg.kappa
+    assert (cfg.a, cfg.b) == pytest.approx((2 * 0.5 * 0.1, 2 * 0.5 * 0.1))
+    assert R2D2LossConfig(kappa_warmup_steps=0).kappa_at(0) == cfg.kappa
+    with pytest.raises(ValueError, match="r_pos < r_neg"):
+        R2D2LossConfig(r_pos=5, r_neg=5)
+    cfg2 = load_config(R2D2LossConfig, overrides=["r_neg=14", "alpha=0.2"])
+    assert (cfg2.r_neg, cfg2.alpha) == (14, 0.2)
+
+
+def r2d2_outputs(b, d, h, w, seed, same_as=None, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    des = same_as["des"].detach().clone() if same_as is not None else unit_map(b, d, h, w, seed, dtype)
+    return dict(des=des.requires_grad_(), det=torch.rand(b, 1, h, w, generator=g, dtype=dtype).requires_grad_(),
+                qlt=torch.rand(b, 1, h, w, generator=g, dtype=dtype).requires_grad_())
+
+
+def test_r2d2_ap_is_high_for_matching_descriptors_and_low_for_unrelated_ones():
+    b, d, h, w = 2, 32, 48, 48
+    loss = R2D2Loss(R2D2LossConfig(r_neg=6, n_rep=8))
+    out1 = r2d2_outputs(b, d, h, w, 0)
+    flow = identity_flow(b, h, w)
+    same = r2d2_outputs(b, d, h, w, 1, same_as=out1)
+    total, terms = loss(out1, same, flow, step=10_000, generator=torch.Generator().manual_seed(0))
+    assert terms["n_queries"] == round(h * w / 64) * b
+    assert terms["ap"] > 0.95
+    other = r2d2_outputs(b, d, h, w, 2)
+    _, terms_other = loss(out1, other, flow, step=10_000, generator=torch.Generator().manual_seed(0))
+    assert terms_other["ap"] < 0.2
+    # eq. 2 combines the terms with eq. 3's weights
+    c = loss.config
+    assert terms["total"] == pytest.approx(terms["ap_kappa"] + c.a * terms["cosim"] + c.b * terms["peaky"], abs=1e-5)
+    total.backward()
+    assert out1["des"].grad is not None and torch.isfinite(out1["des"].grad).all()
+    assert out1["qlt"].grad.abs().sum() > 0 and same["det"].grad.abs().sum() > 0
+
+
+def test_r2d2_ap_equals_brute_force_lists():
+    """Sampled queries, positives, ring negatives and distractor exclusion against explicit lists."""
+    b, d, h, w = 2, 8, 24, 24
+    cfg = R2D2LossConfig(r_pos=1, r_neg=4, n_rep=6, query_ratio=1 / 16, distractor_ratio=1 / 8)
+    loss = R2D2Loss(cfg)
+    des1, des2 = unit_map(b, d, h, w, 5, torch.float64), unit_map(b, d, h, w, 6, torch.float64)
+    des2 = F.normalize(des2 + 1.5 * des1.roll(1, dims=3), dim=1)  # descriptors similar to a shifted copy
+    flow = identity_flow(b, h, w, shift=(1.2, -0.4), dtype=torch.float64)
+    flow[0, :5] = float("nan")
+    qlt = torch.ones(b, 1, h, w, dtype=torch.float64)
+    _, ap_mean, _, n_q, n_d = loss.ap_kappa_loss(des1, qlt, des2, flow, 0.5, torch.Generator().manual_seed(7))
+
+    xy2, valid = flow_targets(flow, h, w)
+    s = sample_queries(valid, xy2, h, w, cfg.query_ratio, cfg.distractor_ratio, torch.Generator().manual_seed(7))
+    assert valid[s.q_b, s.q_yx1[:, 0], s.q_yx1[:, 1]].all()
+    pos_off, neg_off = ring_offsets(0, 1, True), ring_offsets(4, 5, False)
+    ap = APLoss(nq=cfg.nq)
+    aps = []
+    for qi in range(n_q):
+        bq, (y1, x1), (x2, y2) = int(s.q_b[qi]), s.q_yx1[qi].tolist(), s.q_xy2[qi].tolist()
+        q = des1[bq, :, y1, x1]
+
+        def sims(offsets):
+            out = []
+            for dx, dy in offsets.tolist():
+                if 0 <= x2 + dx < w and 0 <= y2 + dy < h:
+                    out.append(float(q @ des2[bq, :, y2 + dy, x2 + dx]))
+            return out
+
+        pos = max(sims(pos_off))
+        negs = sims(neg_off)
+        for db, (dx, dy) in zip(s.d_b.tolist(), s.d_xy.tolist()):
+            if db != bq or (dx - x2) ** 2 + (dy - y2) ** 2 >= 16:
+                negs.append(float(q @ des2[db, :, dy, dx]))
+        row = torch.tensor([[pos] + negs], dtype=torch.float64)
+        labels = torch.zeros_like(row)
+        labels[0, 0] = 1
+        aps.append(ap(row, labels).item())
+    assert n_d == round(b * h * w / 8)
+    assert ap_mean == pytest.approx(sum(aps) / len(aps), abs=1e-9)
+
+
+def test_gathered_cosine_gradcheck():
+    g = torch.Generator().manual_seed(8)
+    q = F.normalize(torch.randn(5, 4, generator=g, dtype=torch.float64), dim=1).requires_grad_()
+    table = torch.randn(11, 4, generator=g, dtype=torch.float64).requires_grad_()
+    index = torch.randint(0, 11, (5, 6), generator=g)
+    ref = F.normalize(table[index], dim=-1) @ q[:, :, None]
+    torch.testing.assert_close(gathered_cosine(q, table, index, chunk=2), ref[..., 0])
+    assert gradcheck(lambda q_, t_: gathered_cosine(q_, t_, index, chunk=2), (q, table))
+
+
+def test_r2d2_loss_gradcheck():
+    b, d, h, w = 2, 3, 10, 10
+    cfg = R2D2LossConfig(n_rep=4, r_pos=1, r_neg=3, query_ratio=1 / 8, distractor_ratio=1 / 8, nq=10)
+    loss = R2D2Loss(cfg)
+    flow = identity_flow(b, h, w, shift=(0.3, -0.2), dtype=torch.float64)
+    flow[1, -2:] = float("nan")
+    base = r2d2_outputs(b, d, h, w, 9, dtype=torch.float64)
+    inputs = tuple(base[k].detach().clone().requires_grad_() for k in ("des", "det", "qlt"))
+    other = r2d2_outputs(b, d, h, w, 10, dtype=torch.float64)
+    des2 = other["des"].detach().clone().requires_grad_()
+    det2 = other["det"].detach().clone().requires_grad_()
+
+    def f(des1, det1, qlt1, des2_, det2_):
+        o1 = dict(des=des1, det=det1, qlt=qlt1)
+        o2 = dict(des=des2_, det=det2_, qlt=torch.ones_like(det2_))
+        return loss(o1, o2, flow, step=500, generator=torch.Generator().manual_seed(0))[0]
+
+    assert gradcheck(f, (*inputs, des2, det2), fast_mode=True)
+
+
+def test_r2d2_rejects_bad_inputs():
+    loss = R2D2Loss(R2D2LossConfig(n_rep=4, r_neg=3))
+    out = r2d2_outputs(1, 4, 16, 16, 0)
+    flow = identity_flow(1, 16, 16)
+    coarse = dict(out, des=unit_map(1, 4, 2, 2, 0))
+    with pytest.raises(ValueError, match="stride-1"):
+        loss(coarse, out, flow, 0)
+    with pytest.raises(ValueError, match="aflow"):
+        loss(out, out, flow[:, :8], 0)
+    with pytest.raises(ValueError, match="missing key"):
+        loss({"des": out["des"]}, out, flow, 0)
+
+
+# ---------------------------------------------------------------- DISK -------------------------------------------
+
+def test_detection_probability_is_cell_softmax_times_acceptance():
+    det = torch.rand(1, 1, 4, 6, generator=torch.Generator().manual_seed(11), dtype=torch.float64)
+    logp = detection_log_probability(det, 2)  # (1, 6 cells, 4)
+    cell = det[0, 0, 2:4, 2:4].reshape(-1)  # cell (row 1, col 1) = index 4
+    expected = torch.log(torch.softmax(cell, 0) * cell)
+    torch.testing.assert_close(logp[0, 4], expected)
+    assert gradcheck(lambda x: detection_log_probability(x, 2), (det.requires_grad_(),))
+
+
+def test_proposals_lie_in_their_cells_and_acceptance_follows_k():
+    g = torch.Generator().manual_seed(12)
+    det = torch.rand(2, 1, 17, 24, generator=g)  # 17 rows: one partial row of cells is not sampled
+    p = sample_proposals(det, 8, g)
+    assert p.xy.shape == (2, 6, 2)
+    cell = torch.arange(6)
+    assert ((p.xy[..., 0] // 8) == cell % 3).all() and ((p.xy[..., 1] // 8) == cell // 3).all()
+    assert sample_proposals(torch.ones(1, 1, 16, 16), 8, g).accepted.all()
+    assert not sample_proposals(torch.zeros(1, 1, 16, 16), 8, g).accepted.any()
+
+
+def test_rewards_follow_epsilon_and_correspondence():
+    flow_a = torch.tensor([[10.0, 10.0], [float("nan"), float("nan")]])
+    xy_b = torch.tensor([[12, 11], [20, 20]])
+    r = match_rewards(flow_a, xy_b, rho_tp=1.0, rho_fp=0.25, epsilon=3.0)
+    torch.testing.assert_close(r, torch.tensor([[1.0, -0.25], [0.0, 0.0]]))
+
+
+def _tiny_pair(seed: int):
+    g = torch.Generator().manual_seed(seed)
+    des_a = F.normalize(torch.randn(3, 4, generator=g, dtype=torch.float64), dim=1)
+    des_b = F.normalize(des_a + 0.8 * torch.randn(3, 4, generator=g, dtype=torch.float64), dim=1)
+    logp_a = torch.log(torch.rand(3, generator=g, dtype=torch.float64))
+    logp_b = torch.log(torch.rand(3, generator=g, dtype=torch.float64))
+    return des_a, des_b, logp_a, logp_b
+
+
+def test_disk_reward_sign_correct_matches_are_reinforced_false_ones_penalised():
+    des_a, des_b, logp_a, logp_b = (t.requires_grad_() for t in _tiny_pair(13))
+    # feature 0 matches feature 0 correctly; feature 1 only has false matches; feature 2 has no correspondence
+    r = torch.tensor([[1.0, -0.2, -0.2], [-0.2, -0.2, -0.2], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    loss, _ = reinforce_loss(des_a, des_b, logp_a, logp_b, r, theta_M=5.0)
+    g_logp_a, g_des_a = torch.autograd.grad(loss, (logp_a, des_a))
+    assert g_logp_a[0] < 0  # descent raises the detection probability of a correctly matched feature
+    assert g_logp_a[1] > 0  # ... and lowers that of a feature that only matches falsely (rho_fp > 0)
+    assert g_logp_a[2] == 0  # no correspondence, no reward: its detection gets no gradient
+    # (its descriptor still does: it competes in the backward softmax of eq. 9 with rewarded matches)
+
+    def match_prob(step: float) -> torch.Tensor:
+        d_a = F.normalize(des_a.detach() - step * g_des_a, dim=1)
+        return match_log_probability(d_a, des_b.detach(), 5.0).exp()
+
+    before, after = match_prob(0.0), match_prob(0.05)
+    assert after[0, 0] > before[0, 0]  # the correct match becomes more likely
+    assert after[1].sum() < before[1].sum()  # the false matches of feature 1 become less likely
+
+
+def test_disk_detaching_makes_the_descriptor_gradient_that_of_the_expected_reward():
+    des_a, des_b, logp_a, logp_b = _tiny_pair(14)
+    des_a, des_b = des_a.requires_grad_(), des_b.requires_grad_()
+    r = torch.tensor([[1.0, -0.3, -0.3], [-0.3, 1.0, -0.3], [-0.3, -0.3, -0.3]], dtype=torch.float64)
+    theta = 5.0
+    loss, _ = reinforce_loss(des_a, des_b, logp_a, logp_b, r, theta)
+    g_detached = torch.autograd.grad(loss, (des_a, des_b))
+    # eq. 12's gradient wrt descriptors is exactly that of -Σ P(i<->j|δ) R_ij
+    expected_reward = -(match_log_probability(des_a, des_b, theta).exp() * r).sum()
+    g_expected = torch.autograd.grad(expected_reward, (des_a, des_b))
+    for a, b in zip(g_detached, g_expected):
+        torch.testing.assert_close(a, b)
+    # without detaching, the weight P would add its own gradient: a different one
+    log_match = match_log_probability(des_a, des_b, theta)
+    gamma = log_match + logp_a[:, None] + logp_b[None, :]
+    not_detached = -(log_match.exp() * r * gamma).sum()
+    g_not = torch.autograd.grad(not_detached, (des_a, des_b))
+    assert (g_not[0] - g_detached[0]).abs().max() > 1e-3
+    # the expected reward, the differentiable core of eq. 12, passes a float64 gradcheck
+    assert gradcheck(lambda a, b: -(match_log_probability(a, b, theta).exp() * r).sum(), (des_a, des_b))
+
+
+def test_disk_loss_end_to_end_on_a_perfect_pair():
+    b, d, h, w = 2, 16, 12, 12
+    des = unit_map(b, d, h, w, 15)
+    out1 = dict(des=des.clone().requires_grad_(), det=torch.ones(b, 1, h, w).requires_grad_(),
+                qlt=torch.ones(b, 1, h, w))
+    out2 = dict(des=des.clone().requires_grad_(), det=torch.ones(b, 1, h, w).requires_grad_(),
+                qlt=torch.ones(b, 1, h, w))
+    flow = identity_flow(b, h, w)
+    flow[1] = float("nan")  # the second pair has no correspondence: zero reward
+    loss = DISKLoss(DISKLossConfig(h=1, epsilon=0.5, penalty_ramp_steps=100))
+    total, terms = loss(out1, out2, flow, step=50, generator=torch.Generator().manual_seed(0))
+    assert terms["n_accepted"] == h * w and terms["n_proposals"] == h * w
+    assert terms["precision"] == 1.0 and terms["n_matches"] == h * w
+    assert terms["expected_reward"] > 0
+    assert terms["rho_fp"] == pytest.approx(0.0154 / 2) and terms["lambda_kp"] == pytest.approx(0.001 / 2)
+    total.backward()
+    assert torch.isfinite(out1["des"].grad).all() and out1["det"].grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="penalty magnitude"):
+        DISKLossConfig(rho_fp=-0.25)
+    with pytest.raises(ValueError, match="stride-1"):
+        loss(dict(out1, des=unit_map(b, d, 3, 3, 0)), out2, flow, 0)
+
+
+def test_det_cells_ignores_partial_cells():
+    det = torch.arange(5 * 7.0).view(1, 1, 5, 7)
+    cells = det_cells(det, 2)
+    assert cells.shape == (1, 6, 4)
+    torch.testing.assert_close(cells[0, 4], torch.tensor([16.0, 17.0, 23.0, 24.0]))
+
+
+# ---------------------------------------------------------------- distillation -----------------------------------
+
+def _teacher(b, d, h, w, seed, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    return dict(des=unit_map(b, d, h, w, seed, dtype), det=torch.rand(b, 1, h, w, generator=g, dtype=dtype),
+                qlt=torch.rand(b, 1, h, w, generator=g, dtype=dtype))
+
+
+def test_pooled_teacher_descriptors_are_normalised_cell_means():
+    t = _teacher(1, 4, 16, 24, 16)["des"]
+    pooled = pool_teacher_descriptors(t, (2, 3))
+    manual = F.normalize(t[:, :, 8:16, 16:24].mean(dim=(2, 3)), dim=1)
+    torch.testing.assert_close(pooled[:, :, 1, 2], manual)
+    # a student that rounds partial cells up: the edge cell averages what it holds
+    part = pool_teacher_descriptors(t[:, :, :, :20], (2, 3))
+    torch.testing.assert_close(part[:, :, 0, 2], F.normalize(t[:, :, :8, 16:20].mean(dim=(2, 3)), dim=1))
+    with pytest.raises(ValueError, match="cannot be pooled"):
+        pool_teacher_descriptors(t, (5, 3))
+
+
+def test_distillation_is_minimal_when_student_equals_teacher():
+    teacher = _teacher(2, 8, 16, 16, 17)
+    target_det = teacher["det"] * teacher["qlt"]
+    student = dict(des=pool_teacher_descriptors(teacher["des"], (2, 2)).requires_grad_(),
+                   det=target_det.clone().requires_grad_())
+    loss = DistillLoss()
+    total, terms = loss(student, teacher)
+    assert terms["descriptor"] == pytest.approx(0.0, abs=1e-10)
+    total.backward()
+    assert student["det"].grad.abs().max() < 1e-6  # BCE's minimum over the student is at the target
+    for delta in (-0.05, 0.05):
+        moved = dict(des=student["des"].detach(), det=(target_det + delta).clamp(0.01, 0.99))
+        assert loss(moved, teacher)[1]["detection"] > terms["detection"]
+    other = dict(des=pool_teacher_descriptors(_teacher(2, 8, 16, 16, 18)["des"], (2, 2)), det=target_det)
+    assert loss(other, teacher)[1]["descriptor"] > 0.5
+
+
+def test_distillation_weights_have_the_multitask_gradients():
+    teacher = _teacher(2, 8, 16, 16, 19)
+    student = dict(des=unit_map(2, 8, 2, 2, 20), det=torch.rand(2, 1, 16, 16, generator=torch.Generator().manual_seed(21)))
+    loss = DistillLoss()
+    total, terms = loss(student, teacher)
+    g1, g2 = torch.autograd.grad(total, (loss.w1, loss.w2))
+    assert g1.item() == pytest.approx(1 - terms["descriptor"], rel=1e-5)  # d/dw1 of e^-w1 L1 + w1 at w1 = 0
+    assert g2.item() == pytest.approx(1 - 2 * terms["detection"], rel=1e-5)
+    with torch.no_grad():  # the weights' optimum: w1 = log L1, w2 = log 2 L2
+        loss.w1.fill_(math.log(terms["descriptor"]))
+        loss.w2.fill_(math.log(2 * terms["detection"]))
+    total_opt, _ = loss(student, teacher)
+    g1, g2 = torch.autograd.grad(total_opt, (loss.w1, loss.w2))
+    assert abs(g1.item()) < 1e-5 and abs(g2.item()) < 1e-5
+    assert total_opt.item() < total.item()
+    # teacher is a target: no gradient flows into it
+    t_req = {k: v.clone().requires_grad_() for k, v in teacher.items()}
+    total_t, _ = loss(student, t_req)
+    total_t.backward()
+    assert all(v.grad is None for v in t_req.values())
+
+
+def test_distillation_gradcheck():
+    teacher = _teacher(1, 3, 8, 8, 22, torch.float64)
+    g = torch.Generator().manual_seed(23)
+    des_s = unit_map(1, 3, 2, 2, 24, torch.float64).requires_grad_()
+    det_s = (torch.rand(1, 1, 8, 8, generator=g, dtype=torch.float64) * 0.8 + 0.1).requires_grad_()
+    loss = DistillLoss().double()
+    assert gradcheck(lambda ds, dt: loss(dict(des=ds, det=dt), teacher)[0], (des_s, det_s))
+    with pytest.raises(ValueError, match="differ"):
+        loss(dict(des=des_s, det=det_s[:, :, :4]), teacher)

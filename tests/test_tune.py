@@ -1,0 +1,487 @@
+"""Hyperparameter search (issue 6): search spaces of Tables 4-6, ASHA + GP search on Ray Tune, resume
+after a killed driver, a two-node loopback cluster, the surrogate report, and cleanup of every Ray
+process and temporary file a test starts.
+
+The search machinery runs on the synthetic runner (a known function through the same trial code); one
+search runs real `astrofeat train` trials on tiny images. Ray processes are found and stopped by the
+temporary folders each test gives them (never by name: other Ray users may share the machine).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from astrofeat.config import ConfigError
+from astrofeat.tune.config import AshaSection, ResourcesSection, load_search_config
+from astrofeat.tune.report import fit_surrogate, surrogate_maximiser
+from astrofeat.tune.spaces import ParameterSpec, SearchSpace
+from astrofeat.tune.synthetic import SyntheticConfig, objective, optimum_unit
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+ASTROFEAT = Path(sys.executable).parent / "astrofeat"
+
+# ------------------------------------------------------------------ Ray process bookkeeping
+
+
+def ray_processes(root: str | Path) -> list[int]:
+    """PIDs of processes whose command line mentions ``root`` (Ray's temp dir), and their children."""
+    import psutil
+
+    root = str(root)
+    found = set()
+    for p in psutil.process_iter(["pid", "cmdline"]):
+        try:
+            if any(root in a for a in (p.info["cmdline"] or [])):
+                found.add(p.pid)
+                found.update(c.pid for c in p.children(recursive=True))
+        except psutil.Error:
+            continue
+    return sorted(found - {os.getpid()})
+
+
+def stop_processes(pids: list[int], grace: float = 5.0) -> None:
+    """SIGTERM the given processes (ours, by pid), then SIGKILL what is left after ``grace`` s."""
+    import psutil
+
+    procs = []
+    for pid in pids:
+        try:
+            procs.append(psutil.Process(pid))
+        except psutil.NoSuchProcess:
+            continue
+    for p in procs:
+        with_ignored(p.terminate)
+    _, alive = psutil.wait_procs(procs, timeout=grace)
+    for p in alive:
+        with_ignored(p.kill)
+    psutil.wait_procs(alive, timeout=5)
+
+
+def with_ignored(fn) -> None:
+    import psutil
+
+    try:
+        fn()
+    except psutil.Error:
+        pass
+
+
+def wait_gone(root: Path, timeout: float = 20.0) -> list[int]:
+    deadline = time.time() + timeout
+    left = ray_processes(root)
+    while left and time.time() < deadline:
+        time.sleep(0.5)
+        left = ray_processes(root)
+    return left
+
+
+@pytest.fixture
+def ray_root():
+    """A short temp folder for Ray's files (Unix socket paths are limited); afterwards no process may
+    still use it, and it is removed."""
+    root = Path(tempfile.mkdtemp(prefix="aft-", dir="/tmp"))
+    try:
+        yield root
+    finally:
+        import ray
+
+        if ray.is_initialized():
+            ray.shutdown()
+        left = wait_gone(root)
+        stop_processes(left)
+        shutil.rmtree(root, ignore_errors=True)
+        assert not left, f"Ray processes left running from {root}: {left}"
+        assert not root.exists()
+
+
+# ------------------------------------------------------------------ configs
+
+
+def synthetic_yaml(path: Path, trials: int, space: list[dict], **sections) -> Path:
+    doc = {"name": "synthetic-test", "trials": trials, "max_failures": 1, "space": space,
+           "asha": {"eta": 3, "r0": 2, "r_max": 18}, "searcher": {"n_initial": 4, "gp_startup_trials": 4},
+           "trial": {"runner": "synthetic", "synthetic": {"step_seconds": 0.01}},
+           "report": {"restarts": 2, "samples": 2000, "pd_samples": 64}, "ray": {"verbose": 0}}
+    for k, v in sections.items():
+        doc[k] = {**doc.get(k, {}), **v} if isinstance(v, dict) else v
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+SMALL_SPACE = [
+    {"name": "x", "key": "loss.config.alpha", "type": "uni", "initial": [0.4, 0.5], "range": [0.0, 1.0],
+     "group": "loss", "label": "$\\alpha$"},
+    {"name": "wd", "key": "train.weight_decay", "type": "log", "initial": [0.9e-6, 1.1e-6], "range": [1e-8, 1e-3],
+     "group": "opt"},
+    {"name": "n", "key": "loss.config.n_rep", "type": "int", "initial": [23, 25], "range": [16, 32], "group": "loss"},
+    {"name": "h", "key": "loss.config.h", "type": "cat", "initial": [8], "range": [6, 8, 12], "group": "loss"},
+    {"name": "synth", "key": "data.homography_pairs", "type": "cat", "initial": [False], "range": [False, True],
+     "group": "data"},
+]
+
+#: Tables 4, 5 and 6: name -> (type, initial, range)
+TABLES = {
+    "search_hafe_disk.yaml": {
+        "rho_fp": ("uni", [0.23, 0.27], [0.0, 0.5]), "h": ("cat", [8], [6, 8, 12]),
+        "theta_M": ("log", [48, 52], [20, 500]), "epsilon": ("uni", [1.4, 1.6], [1.0, 5.0]),
+        "wd": ("log", [0.9e-6, 1.1e-6], [1e-8, 1e-3]), "lambda_r": ("uni", [8, 12], [0, 20]),
+        "lambda_p": ("uni", [0.45, 0.55], [0.2, 0.9]), "lambda_n": ("uni", [0.08, 0.12], [0.0, 0.3]),
+        "synth": ("cat", [False], [False, True])},
+    "search_hafe_r2d2.yaml": {
+        "alpha": ("uni", [0.23, 0.27], [0.1, 1.0]), "beta": ("uni", [0.18, 0.22], [0.05, 0.5]),
+        "kappa": ("uni", [0.58, 0.62], [0.5, 0.99]), "n_rep": ("int", [23, 25], [16, 32]),
+        "r_pos": ("int", [1, 2], [1, 5]), "r_neg": ("int", [9, 11], [6, 20]),
+        "wd": ("log", [0.9e-6, 1.1e-6], [1e-8, 1e-3]), "lambda_r": ("uni", [8, 12], [0, 20]),
+        "lambda_p": ("uni", [0.45, 0.55], [0.2, 0.9]), "lambda_n": ("uni", [0.08, 0.12], [0.0, 0.3]),
+        "synth": ("cat", [False], [False, True])},
+    "search_lafe.yaml": {
+        "arch": ("cat", ["mn2"], ["mn2", "mn3", "en0"]), "desc_se": ("cat", [True], [True, False]),
+        "wd": ("log", [0.9e-8, 1.1e-8], [1e-9, 1e-5]), "lambda_g_st": ("uni", [1.08, 1.12], [1.0, 1.3]),
+        "lambda_sigma_st": ("uni", [0.01, 0.02], [0.0, 0.1])},
+}
+MODEL = {"search_hafe_disk.yaml": ("hafe-disk", "disk"), "search_hafe_r2d2.yaml": ("hafe-r2d2", "r2d2"),
+         "search_lafe.yaml": ("lafe", "distill")}
+
+
+@pytest.mark.parametrize("name", sorted(TABLES))
+def test_shipped_spaces_are_the_papers_tables(name):
+    cfg = load_search_config(CONFIGS / name, ["trial.runner=synthetic"])
+    space = cfg.search_space()
+    assert {p.name: (p.type, p.initial, p.range) for p in space} == TABLES[name]
+    assert cfg.trials == 243 and cfg.searcher.n_initial == 10
+    assert (cfg.asha.eta, cfg.asha.r0, cfg.asha.r_max) == (3, 1500, 24000)
+    assert cfg.asha.decision_steps() == [1500, 4500, 13500]
+    assert cfg.trial.objective_metric == ("val_loss" if "lafe" in name else "m_score")
+    # every key exists in the training config schema, for every choice and both ends of every range
+    from astrofeat.train.config import load_train_config
+    from astrofeat.tune.trainable import probe_points
+
+    model, loss = MODEL[name]
+    probes = probe_points(space)
+    for p in space:
+        visited = {repr(pt[p.name]) for pt in probes}
+        assert visited >= {repr(p.coerce(v)) for v in (p.choices if p.type == "cat" else p.range)}
+    for point in probes:
+        load_train_config(None, [f"model.name={model}", f"loss.name={loss}", *space.overrides(point)])
+    with pytest.raises(ConfigError):
+        load_train_config(None, [f"model.name={model}", f"loss.name={loss}", "loss.config.no_such_key=1"])
+
+
+def test_space_sampling_normalisation_and_overrides():
+    space = SearchSpace([ParameterSpec(**p) for p in SMALL_SPACE])
+    pts = space.initial_points(50, seed=3)
+    for pt in pts:
+        assert 0.4 <= pt["x"] <= 0.5 and 0.9e-6 <= pt["wd"] <= 1.1e-6 and 23 <= pt["n"] <= 25
+        assert pt["h"] == 8 and pt["synth"] is False and isinstance(pt["n"], int)
+    assert pts == space.initial_points(50, seed=3) and pts != space.initial_points(50, seed=4)
+    u = space.normalise([{"x": 0.25, "wd": 1e-8, "n": 24, "h": 12, "synth": True},
+                         {"x": 1.0, "wd": 10 ** -5.5, "n": 16, "h": 6, "synth": False}])
+    assert np.allclose(u, [[0.25, 0.0, 0.5, 1.0, 1.0], [1.0, 0.5, 0.0, 0.0, 0.0]])
+    back = space.denormalise(u)[1]
+    assert back["n"] == 16 and back["h"] == 6 and back["synth"] is False and math.isclose(back["wd"], 10 ** -5.5)
+    assert np.allclose(space.snap(np.array([[0.3, 0.3, 0.53, 0.6, 0.4]])), [[0.3, 0.3, 0.5, 0.5, 0.0]])
+    assert space.overrides({"x": 0.5, "wd": 1e-8, "n": 20, "h": 12, "synth": True}) == [
+        "loss.config.alpha=0.5", "train.weight_decay=1e-08", "loss.config.n_rep=20", "loss.config.h=12",
+        "data.homography_pairs=true"]
+    d = space.optuna_distributions()
+    assert d["wd"].log and d["n"].low == 16 and list(d["h"].choices) == [6, 8, 12]
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"type": "normal"}, "type 'normal'"),
+    ({"initial": [0.9, 1.2]}, "outside range"),
+    ({"type": "log", "range": [0.0, 1.0]}, "low > 0"),
+    ({"key": ""}, "key"),
+    ({"name": "1x"}, "identifier"),
+    ({"type": "cat", "initial": [7], "range": [6, 8]}, "not in range"),
+    ({"type": "int", "initial": [1.5, 2], "range": [1, 5]}, "whole numbers"),
+])
+def test_bad_space_is_a_clear_error(tmp_path, bad, message):
+    p = {**SMALL_SPACE[0], **bad}
+    path = synthetic_yaml(tmp_path / "s.yaml", 3, [p])
+    with pytest.raises(ConfigError, match=message) as e:
+        load_search_config(path)
+    assert str(path) in str(e.value)
+
+
+def test_bad_search_settings_are_clear_errors(tmp_path):
+    path = synthetic_yaml(tmp_path / "s.yaml", 3, SMALL_SPACE)
+    with pytest.raises(ConfigError, match="not multiples"):
+        load_search_config(path, ["asha.report_every=4"])  # decisions at 2 and 6
+    with pytest.raises(ConfigError, match="bogus"):
+        load_search_config(path, ["asha.bogus=1"])
+    with pytest.raises(ConfigError, match="not parameters"):
+        load_search_config(path, ["trial.synthetic.relevance={zz: 0}"])
+    with pytest.raises(ConfigError, match="repeated"):
+        synthetic_yaml(tmp_path / "d.yaml", 3, [SMALL_SPACE[0], {**SMALL_SPACE[1], "name": "x"}])
+        load_search_config(tmp_path / "d.yaml")
+    with pytest.raises(ConfigError, match="train_config"):
+        load_search_config(path, ["trial.runner=astrofeat_train"])
+
+
+def test_asha_rungs_match_ray():
+    from ray.tune.schedulers import AsyncHyperBandScheduler
+
+    for eta, r0, r_max, want in ((3, 1500, 24000, [1500, 4500, 13500]), (3, 2, 18, [2, 6]), (2, 5, 40, [5, 10, 20])):
+        a = AshaSection(eta=eta, r0=r0, r_max=r_max)
+        assert a.decision_steps() == want
+        sched = AsyncHyperBandScheduler(time_attr="step", metric="score", mode="max", max_t=r_max, grace_period=r0,
+                                        reduction_factor=eta, brackets=1)
+        ray_rungs = sorted(milestone for milestone, _ in sched._brackets[0]._rungs)  # Ray's own milestones
+        assert [m for m in ray_rungs if m < r_max] == want
+
+
+def test_concurrency_from_resources():
+    from astrofeat.tune.search import concurrency
+
+    cluster = {"CPU": 16.0, "GPU": 6.0, "tune_slot": 2.0}
+    assert concurrency(ResourcesSection(cpus_per_trial=2), cluster) == 8
+    assert concurrency(ResourcesSection(cpus_per_trial=2, gpus_per_trial=1), cluster) == 6  # the paper's six GPUs
+    assert concurrency(ResourcesSection(cpus_per_trial=1, custom={"tune_slot": 1}), cluster) == 2
+    assert concurrency(ResourcesSection(cpus_per_trial=1, max_concurrent=3), cluster) == 3
+    with pytest.raises(ValueError, match="GPU"):
+        concurrency(ResourcesSection(gpus_per_trial=1), {"CPU": 4.0})
+
+
+# ------------------------------------------------------------------ surrogate report
+
+
+def test_surrogate_recovers_optimum_and_irrelevant_parameters():
+    """f peaks at x = 0.3, wd = 1e-5; n, h and lam do not matter. The GP must find the optimum and give
+    the irrelevant parameters the longest length scales (Tables 4-6 "Scale": 100 = negligible)."""
+    space = SearchSpace([ParameterSpec("x", "a.x", "uni", [0.4, 0.5], [0.0, 1.0]),
+                         ParameterSpec("wd", "a.wd", "log", [1e-6, 1e-6], [1e-8, 1e-3]),
+                         ParameterSpec("n", "a.n", "int", [20, 22], [16, 32]),
+                         ParameterSpec("h", "a.h", "cat", [8], [6, 8, 12]),
+                         ParameterSpec("lam", "a.lam", "uni", [8, 12], [0.0, 20.0])])
+    cfg = SyntheticConfig(optimum={"x": 0.3, "wd": 1e-5}, relevance={"n": 0, "h": 0, "lam": 0}, width=0.3).check(space)
+    rng = np.random.default_rng(0)
+    points = space.denormalise(space.snap(rng.random((60, len(space)))))
+    scores = objective(space, cfg, space.normalise(points)) + 0.01 * rng.standard_normal(60)
+    s = fit_surrogate(space, points, scores, restarts=4, seed=0)
+    relevant, irrelevant = s.length_scales[:2], s.length_scales[2:]
+    assert irrelevant.min() > 10 * relevant.max(), s.length_scales
+    assert irrelevant.min() > 50  # at (or near) the bound of 100
+    u, mean = surrogate_maximiser(s, samples=10000, refine=5, seed=0)
+    assert np.abs(u[:2] - optimum_unit(space, cfg)[:2]).max() < 0.05, u
+    smmm = space.denormalise(u)[0]
+    assert abs(smmm["x"] - 0.3) < 0.05 and abs(math.log10(smmm["wd"]) + 5) < 0.25
+    assert abs(mean - 1.0) < 0.05
+
+
+# ------------------------------------------------------------------ searches on Ray
+
+
+def read_trials(out: Path) -> list[dict]:
+    return json.loads((out / "trials.json").read_text())
+
+
+def test_small_search_with_failures_writes_table_and_plots(tmp_path, ray_root):
+    """9 trials, r0 = 2 steps, through run_search; one trial fails once (retried from its checkpoint),
+    one fails every time (ERROR after max_failures retries) and the search still completes."""
+    from astrofeat.tune.search import run_search
+
+    markers = tmp_path / "failures"
+    path = synthetic_yaml(tmp_path / "s.yaml", 9, SMALL_SPACE,
+                          trial={"runner": "synthetic", "synthetic": {
+                              "step_seconds": 0.01, "optimum": {"x": 0.3, "wd": 1e-6},
+                              "relevance": {"n": 0.0, "synth": 0.0}, "fail_at_step": 5,
+                              "fail_attempts": [1, 99], "fail_marker_dir": str(markers)}},
+                          ray={"verbose": 0, "temp_dir": str(ray_root), "num_cpus": 2})
+    cfg = load_search_config(path)
+    out = tmp_path / "out"
+    t0 = time.time()
+    trials = run_search(cfg, out)
+    elapsed = time.time() - t0
+    assert len(trials) == 9 and (out / "trials.csv").is_file() and (out / "results.csv").is_file()
+    status = [t["status"] for t in trials]
+    assert status.count("ERROR") == 1 and status.count("TERMINATED") == 8, status
+    failed = next(t for t in trials if t["status"] == "ERROR")
+    assert "synthetic failure at step 5" in failed["error"]
+    # the trial that failed once was retried from its step-4 checkpoint and finished
+    rows = [json.loads(line) for t in trials for line in (out / "ray" / t["dir"] / "result.json").read_text().splitlines()]
+    retried = {r["trial_id"] for r in rows if r["resumed_from_step"] == 4}
+    assert len(retried) == 2 and failed["trial_id"] in retried  # both failing trials restarted at step 4
+    # ASHA: trials are stopped only at decision steps 2 and 6; some ran to r_max = 18
+    ok = [t for t in trials if t["status"] == "TERMINATED"]
+    assert all(t["last_step"] in (2, 6, 18) for t in ok) and any(t["last_step"] == 18 for t in ok)
+    assert any(t["stopped_early"] for t in ok)
+    # the score is the best validation (running max of the objective)
+    for t in ok:
+        assert t["score"] == max(r["objective"] for r in rows if r["trial_id"] == t["trial_id"])
+    # the first n_initial = 4 trials are the points drawn from the initial ranges
+    first = cfg.search_space().initial_points(4, cfg.searcher.seed)
+    assert all(any(t["params"] == p for t in trials) for p in first)
+    info = json.loads((out / "search_info.json").read_text())
+    assert info["concurrency"] == 2 and info["decision_steps"] == [2, 6]
+    assert load_search_config(out / "search_config.yaml").trials == 9  # the resolved config is saved
+    rep = out / "report"
+    table = (rep / "table.md").read_text()
+    assert "| Group | Name | Type | Initial | Range | Scale | Result | SMMM |" in table
+    assert all(f"| {n} |" in table for n in ("$\\alpha$", "wd", "n", "h", "synth"))
+    for png in ("pd_1d.png", "pd_2d.png"):
+        assert (rep / png).stat().st_size > 10_000
+    assert len((rep / "table.csv").read_text().splitlines()) == 1 + 5
+    print(f"small search: {elapsed:.1f} s")
+    # Ray's temporary folder for this search is gone (its processes are checked by the fixture)
+    assert list(ray_root.iterdir()) == []
+
+
+def _poll(predicate, timeout: float, what: str):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.5)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@pytest.mark.slow
+def test_killed_driver_resumes_without_rerunning_finished_trials(tmp_path, ray_root):
+    """Run `astrofeat tune` in a subprocess, SIGKILL it after two trials finished, `--resume`: the
+    search completes, finished trials are neither restarted nor changed, unfinished ones continue."""
+    starts = tmp_path / "starts.jsonl"
+    path = synthetic_yaml(tmp_path / "s.yaml", 6, SMALL_SPACE,
+                          searcher={"n_initial": 6, "gp_startup_trials": 6},
+                          asha={"eta": 3, "r0": 2, "r_max": 18},
+                          trial={"runner": "synthetic", "synthetic": {"step_seconds": 0.15, "start_log": str(starts)}},
+                          ray={"verbose": 0, "temp_dir": str(ray_root), "num_cpus": 2}, report={"enabled": False})
+    out = tmp_path / "out"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    log = open(tmp_path / "driver.log", "w")
+    driver = subprocess.Popen([str(ASTROFEAT), "tune", str(path), "--out", str(out)], stdout=log, stderr=log, env=env)
+    try:
+        def progress():
+            done = json.loads((out / "finished_trials.json").read_text()) if (out / "finished_trials.json").is_file() else {}
+            running = [d for d in (out / "ray").glob("*/result.json") if d.parent.name not in done] if done else []
+            return done if len(done) >= 2 and any(r.stat().st_size for r in running) else None
+        _poll(progress, 180, "two finished trials and one running with a checkpoint")
+        driver.send_signal(signal.SIGKILL)
+        driver.wait(30)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+        log.close()
+    # the local Ray started by the killed driver shares its fate
+    assert wait_gone(ray_root) == []
+    finished = json.loads((out / "finished_trials.json").read_text())
+    before = {t: (out / "ray" / t / "result.json").read_text() for t in finished}
+    n_starts = len(starts.read_text().splitlines())
+    r = subprocess.run([str(ASTROFEAT), "tune", "--resume", "--out", str(out)], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    trials = read_trials(out)
+    assert len(trials) == 6 and all(t["status"] == "TERMINATED" for t in trials)
+    for t in finished:  # kept as they were: no new results
+        assert (out / "ray" / t / "result.json").read_text() == before[t]
+    lines = [json.loads(line) for line in starts.read_text().splitlines()]
+    by_id = {t["trial_id"]: t for t in trials}
+    keys = {json.dumps(by_id[t]["params"], sort_keys=True) for t in finished}
+    for line in lines[n_starts:]:  # starts after the resume: never a finished trial
+        assert json.dumps(line["point"], sort_keys=True) not in keys
+    assert any(line["start_step"] > 0 for line in lines[n_starts:])  # an unfinished trial continued
+    assert (out / "trials.csv").read_text().count("\n") == 7
+    assert ray_processes(ray_root) == []
+
+
+@pytest.mark.slow
+def test_two_node_loopback_cluster_runs_trials_on_both_nodes(tmp_path):
+    """`ray start --head` and `ray start --address` (127.0.0.1, one CPU and one tune_slot each, their
+    own temp dirs and ports): four trials needing a tune_slot each run on both nodes."""
+    from astrofeat.tune.search import run_search
+
+    ray_bin = Path(sys.executable).parent / "ray"
+    head_dir = Path(tempfile.mkdtemp(prefix="afh-", dir="/tmp"))
+    worker_dir = Path(tempfile.mkdtemp(prefix="afw-", dir="/tmp"))
+    ports = free_ports(14)
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    common = ["--node-ip-address=127.0.0.1", "--num-cpus=1", '--resources={"tune_slot": 1}', "--disable-usage-stats"]
+
+    def node_ports(p):
+        return [f"--node-manager-port={p[0]}", f"--object-manager-port={p[1]}", f"--metrics-export-port={p[2]}",
+                f"--runtime-env-agent-port={p[3]}", f"--dashboard-agent-grpc-port={p[4]}",
+                f"--dashboard-agent-listen-port={p[5]}"]
+
+    head_port = ports[0]
+    try:
+        workers_h, workers_w = worker_range(), worker_range()
+        subprocess.run([str(ray_bin), "start", "--head", f"--port={head_port}", "--include-dashboard=false",
+                        f"--temp-dir={head_dir}", *common, *node_ports(ports[1:7]),
+                        f"--min-worker-port={workers_h[0]}", f"--max-worker-port={workers_h[1]}"],
+                       check=True, capture_output=True, env=env, timeout=120)
+        subprocess.run([str(ray_bin), "start", f"--address=127.0.0.1:{head_port}", f"--temp-dir={worker_dir}",
+                        *common, *node_ports(ports[7:13]),
+                        f"--min-worker-port={workers_w[0]}", f"--max-worker-port={workers_w[1]}"],
+                       check=True, capture_output=True, env=env, timeout=120)
+        path = synthetic_yaml(tmp_path / "s.yaml", 4, SMALL_SPACE, searcher={"n_initial": 4},
+                              resources={"cpus_per_trial": 1, "custom": {"tune_slot": 1}},
+                              trial={"runner": "synthetic", "synthetic": {"step_seconds": 0.1}},
+                              ray={"verbose": 0, "address": f"127.0.0.1:{head_port}"}, report={"enabled": False})
+        out = tmp_path / "out"
+        trials = run_search(load_search_config(path), out)
+        info = json.loads((out / "search_info.json").read_text())
+        assert info["nodes"] == 2 and info["concurrency"] == 2
+        assert len(trials) == 4 and all(t["status"] == "TERMINATED" for t in trials)
+        nodes = {n for t in trials for n in t["nodes"]}
+        assert len(nodes) == 2, [(t["trial_id"], t["nodes"], t["hostname"], t["pid"]) for t in trials]
+    finally:
+        import ray
+
+        if ray.is_initialized():
+            ray.shutdown()
+        # stop exactly the processes of these two nodes (found by their temp dirs), raylets first
+        for d in (worker_dir, head_dir):
+            stop_processes(ray_processes(d))
+        left = ray_processes(head_dir) + ray_processes(worker_dir)
+        shutil.rmtree(head_dir, ignore_errors=True)
+        shutil.rmtree(worker_dir, ignore_errors=True)
+    assert left == [], f"Ray processes left running: {left}"
+
+
+def free_ports(n: int) -> list[int]:
+    socks, ports = [], []
+    try:
+        for _ in range(n):
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+            ports.append(s.getsockname()[1])
+    finally:
+        for s in socks:
+            s.close()
+    return ports
+
+
+def worker_range(size: int = 40) -> tuple[int, int]:
+    """A run of ``size`` free ports for a node's worker processes."""
+    rng = np.random.default_rng()
+    for _ in range(100):
+        lo = int(rng.integers(20000, 30000))
+        try:
+            socks = []
+            for p in range(lo, lo + size):
+                s = socket.socket()
+                s.bind(("127.0.0.1", p))
+                socks.append(s)
+            return lo, lo + size - 1
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port range")
