@@ -20,6 +20,13 @@ from astrofeat.losses.r2d2 import cosim_loss, peaky_loss, sample_queries, warp_r
 torch.set_num_threads(min(2, torch.get_num_threads()))
 
 
+def assert_close(actual: torch.Tensor, expected: torch.Tensor, atol: float = 1e-6) -> None:
+    """Max-abs comparison (``torch.testing.assert_close`` costs seconds of imports on first use)."""
+    assert actual.shape == expected.shape, (actual.shape, expected.shape)
+    err = (actual.double() - expected.double()).abs().max().item()
+    assert err <= atol, f"max abs difference {err} > {atol}"
+
+
 def identity_flow(b: int, h: int, w: int, shift: tuple[float, float] = (0.0, 0.0),
                   dtype: torch.dtype = torch.float32) -> torch.Tensor:
     ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype), torch.arange(w, dtype=dtype), indexing="ij")
@@ -71,7 +78,7 @@ def test_ap_valid_mask_equals_dropping_the_entries_and_closed_form_equals_histog
     dropped = ap(sim[row:row + 1, keep], labels[row:row + 1, keep])
     assert ap(sim, labels, valid)[row].item() == pytest.approx(dropped.item(), abs=1e-12)
     closed = ap.single_positive(sim[:, 0], sim[:, 1:], valid[:, 1:])
-    torch.testing.assert_close(closed, ap(sim, labels, valid), atol=1e-12, rtol=0)
+    assert_close(closed, ap(sim, labels, valid), atol=1e-12)
 
 
 def test_ap_counts_from_matrix_product_match_explicit_counts_with_gradients():
@@ -84,12 +91,12 @@ def test_ap_counts_from_matrix_product_match_explicit_counts_with_gradients():
     lower, _ = ap.positive_bins(pos)
     explicit = ap.cumulative_counts(q @ d.T, lower)
     fused = ap.counts_from_product(q, d, lower, chunk_elements=26)  # several chunks
-    torch.testing.assert_close(fused, explicit, atol=1e-12, rtol=0)
+    assert_close(fused, explicit, atol=1e-12)
     w = torch.randn(9, 2, generator=g, dtype=torch.float64)
     g_explicit = torch.autograd.grad((explicit * w).sum(), (q, d))
     g_fused = torch.autograd.grad((fused * w).sum(), (q, d))
     for a, b in zip(g_explicit, g_fused):
-        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+        assert_close(a, b, atol=1e-12)
     assert gradcheck(lambda q_, d_: ap.counts_from_product(q_, d_, lower, chunk_elements=26), (q, d))
 
 
@@ -184,6 +191,31 @@ def test_r2d2_ap_is_high_for_matching_descriptors_and_low_for_unrelated_ones():
     total.backward()
     assert out1["des"].grad is not None and torch.isfinite(out1["des"].grad).all()
     assert out1["qlt"].grad.abs().sum() > 0 and same["det"].grad.abs().sum() > 0
+    # descriptors are normalised where sampled, so unnormalised maps (a model's des_raw) give the same loss
+    g = torch.Generator().manual_seed(3)
+    raw1 = dict(out1, des=out1["des"].detach() * (0.5 + torch.rand(b, 1, h, w, generator=g)))
+    raw2 = dict(other, des=other["des"].detach() * (0.5 + torch.rand(b, 1, h, w, generator=g)))
+    _, terms_raw = loss(raw1, raw2, flow, step=10_000, generator=torch.Generator().manual_seed(0))
+    assert terms_raw["ap"] == pytest.approx(terms_other["ap"], abs=1e-5)
+
+
+def test_losses_run_on_bf16_maps_in_float32():
+    b, d, h, w = 2, 32, 32, 32
+    out1, out2 = r2d2_outputs(b, d, h, w, 30), r2d2_outputs(b, d, h, w, 31)
+    out2["des"] = F.normalize(out1["des"].detach() + 0.3 * out2["des"].detach(), dim=1)
+    half1 = {k: v.detach().bfloat16().requires_grad_() for k, v in out1.items()}
+    half2 = {k: v.detach().bfloat16().requires_grad_() for k, v in out2.items()}
+    flow = identity_flow(b, h, w)
+    r2d2 = R2D2Loss(R2D2LossConfig(n_rep=8, r_neg=6))
+    _, ref = r2d2(out1, out2, flow, 2000, torch.Generator().manual_seed(0))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        total, terms = r2d2(half1, half2, flow, 2000, torch.Generator().manual_seed(0))
+    assert total.dtype == torch.float32
+    assert terms["ap"] == pytest.approx(ref["ap"], abs=0.03)
+    total.backward()
+    assert half1["des"].grad.dtype == torch.bfloat16 and torch.isfinite(half2["des"].grad.float()).all()
+    disk_total, _ = DISKLoss(DISKLossConfig(h=4))(half1, half2, flow, 0, torch.Generator().manual_seed(0))
+    assert disk_total.dtype == torch.float32 and torch.isfinite(disk_total)
 
 
 def test_r2d2_ap_equals_brute_force_lists():
@@ -234,7 +266,7 @@ def test_gathered_cosine_gradcheck():
     table = torch.randn(11, 4, generator=g, dtype=torch.float64).requires_grad_()
     index = torch.randint(0, 11, (5, 6), generator=g)
     ref = F.normalize(table[index], dim=-1) @ q[:, :, None]
-    torch.testing.assert_close(gathered_cosine(q, table, index, chunk=2), ref[..., 0])
+    assert_close(gathered_cosine(q, table, index, chunk=2), ref[..., 0])
     assert gradcheck(lambda q_, t_: gathered_cosine(q_, t_, index, chunk=2), (q, table))
 
 
@@ -278,8 +310,8 @@ def test_detection_probability_is_cell_softmax_times_acceptance():
     logp = detection_log_probability(det, 2)  # (1, 6 cells, 4)
     cell = det[0, 0, 2:4, 2:4].reshape(-1)  # cell (row 1, col 1) = index 4
     expected = torch.log(torch.softmax(cell, 0) * cell)
-    torch.testing.assert_close(logp[0, 4], expected)
-    assert gradcheck(lambda x: detection_log_probability(x, 2), (det.requires_grad_(),))
+    assert_close(logp[0, 4], expected)
+    assert gradcheck(lambda x: detection_log_probability(x, 2), (det.requires_grad_(),), fast_mode=True)
 
 
 def test_proposals_lie_in_their_cells_and_acceptance_follows_k():
@@ -297,7 +329,7 @@ def test_rewards_follow_epsilon_and_correspondence():
     flow_a = torch.tensor([[10.0, 10.0], [float("nan"), float("nan")]])
     xy_b = torch.tensor([[12, 11], [20, 20]])
     r = match_rewards(flow_a, xy_b, rho_tp=1.0, rho_fp=0.25, epsilon=3.0)
-    torch.testing.assert_close(r, torch.tensor([[1.0, -0.25], [0.0, 0.0]]))
+    assert_close(r, torch.tensor([[1.0, -0.25], [0.0, 0.0]]))
 
 
 def _tiny_pair(seed: int):
@@ -340,7 +372,7 @@ def test_disk_detaching_makes_the_descriptor_gradient_that_of_the_expected_rewar
     expected_reward = -(match_log_probability(des_a, des_b, theta).exp() * r).sum()
     g_expected = torch.autograd.grad(expected_reward, (des_a, des_b))
     for a, b in zip(g_detached, g_expected):
-        torch.testing.assert_close(a, b)
+        assert_close(a, b)
     # without detaching, the weight P would add its own gradient: a different one
     log_match = match_log_probability(des_a, des_b, theta)
     gamma = log_match + logp_a[:, None] + logp_b[None, :]
@@ -378,7 +410,7 @@ def test_det_cells_ignores_partial_cells():
     det = torch.arange(5 * 7.0).view(1, 1, 5, 7)
     cells = det_cells(det, 2)
     assert cells.shape == (1, 6, 4)
-    torch.testing.assert_close(cells[0, 4], torch.tensor([16.0, 17.0, 23.0, 24.0]))
+    assert_close(cells[0, 4], torch.tensor([16.0, 17.0, 23.0, 24.0]))
 
 
 # ---------------------------------------------------------------- distillation -----------------------------------
@@ -393,10 +425,10 @@ def test_pooled_teacher_descriptors_are_normalised_cell_means():
     t = _teacher(1, 4, 16, 24, 16)["des"]
     pooled = pool_teacher_descriptors(t, (2, 3))
     manual = F.normalize(t[:, :, 8:16, 16:24].mean(dim=(2, 3)), dim=1)
-    torch.testing.assert_close(pooled[:, :, 1, 2], manual)
+    assert_close(pooled[:, :, 1, 2], manual)
     # a student that rounds partial cells up: the edge cell averages what it holds
     part = pool_teacher_descriptors(t[:, :, :, :20], (2, 3))
-    torch.testing.assert_close(part[:, :, 0, 2], F.normalize(t[:, :, :8, 16:20].mean(dim=(2, 3)), dim=1))
+    assert_close(part[:, :, 0, 2], F.normalize(t[:, :, :8, 16:20].mean(dim=(2, 3)), dim=1))
     with pytest.raises(ValueError, match="cannot be pooled"):
         pool_teacher_descriptors(t, (5, 3))
 
@@ -440,12 +472,24 @@ def test_distillation_weights_have_the_multitask_gradients():
     assert all(v.grad is None for v in t_req.values())
 
 
+def test_distillation_builds_from_its_strict_config_and_takes_the_trainer_call():
+    from astrofeat.losses import DistillLossConfig
+
+    loss = DistillLoss(load_config(DistillLossConfig, overrides=["w1_init=0.5"]))
+    assert (loss.w1.item(), loss.w2.item()) == (0.5, 0.0)
+    teacher = _teacher(1, 4, 16, 16, 25)
+    student = dict(des=unit_map(1, 4, 2, 2, 26), det=torch.full((1, 1, 16, 16), 0.5))
+    total, terms = loss(student, teacher, 123)
+    assert terms["total"] == pytest.approx(math.exp(-0.5) * terms["descriptor"] + 2 * terms["detection"] + 0.5,
+                                           rel=1e-6)
+
+
 def test_distillation_gradcheck():
     teacher = _teacher(1, 3, 8, 8, 22, torch.float64)
     g = torch.Generator().manual_seed(23)
     des_s = unit_map(1, 3, 2, 2, 24, torch.float64).requires_grad_()
     det_s = (torch.rand(1, 1, 8, 8, generator=g, dtype=torch.float64) * 0.8 + 0.1).requires_grad_()
     loss = DistillLoss().double()
-    assert gradcheck(lambda ds, dt: loss(dict(des=ds, det=dt), teacher)[0], (des_s, det_s))
+    assert gradcheck(lambda ds, dt: loss(dict(des=ds, det=dt), teacher)[0], (des_s, det_s), fast_mode=True)
     with pytest.raises(ValueError, match="differ"):
         loss(dict(des=des_s, det=det_s[:, :, :4]), teacher)

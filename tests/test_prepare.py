@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from astrofeat.cli import app
 from astrofeat.data.correspondence import exact_flow
 from astrofeat.data.format import PairDataset, validate
-from mission_samples import render_frames, write_pds3
+from mission_samples import render_frames, write_isis_cube, write_pds3
 
 runner = CliRunner()
 
@@ -47,6 +47,7 @@ def archive(tmp_path_factory, itokawa):
     write_pds3(bad / "tiny", images[0][:200, :200], poses[0], sun, kind="attached")   # shortest side < 256
     (bad / "readme.txt").write_text("not a product")
     (bad / "pose_only.json").write_text(json.dumps({"image_lines": 10}))              # unreadable ISD
+    write_isis_cube(bad / "bennu.cub", np.zeros((300, 300), np.int16))                # another body
     return root, poses, cam
 
 
@@ -110,11 +111,12 @@ def test_rejected_files_are_listed_with_reasons(prepared, archive):
     assert rows["tiny.img"]["reason"] == "image-too-small"
     assert rows["readme.txt"]["reason"] == "not-a-product"
     assert rows["pose_only.json"]["reason"] == "missing-keyword"
+    assert rows["bennu.cub"]["reason"] == "other-body" and "'bennu'" in rows["bennu.cub"]["detail"]
     summary = json.loads((out / "prepare_summary.json").read_text())
-    assert summary["rejected"] == len(rows) == 6
+    assert summary["rejected"] == len(rows) == 7
     assert summary["rejected_by_reason"] == {"image-too-small": 1, "missing-keyword": 2, "not-a-product": 1,
-                                             "truncated": 2}
-    assert "6 files rejected" in output and "truncated" in output
+                                             "other-body": 1, "truncated": 2}
+    assert "7 files rejected" in output and "truncated" in output
 
 
 def test_prepare_upright_rotation(archive, itokawa, tmp_path):

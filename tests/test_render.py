@@ -249,6 +249,10 @@ def test_close_up_and_upright(scene):
         sc = sample_pair(rng, scene, cam, cfg)
         assert sc.close_up
         assert np.linalg.norm(sc.pose1.position) < 2.5 * scene.radius
+        # the target is lit in both images
+        face, _, _, _ = scene.cast(np.asarray(sc.pose1.position), sc.pose1.boresight_body[None])
+        n = scene.face_normals[face[0]]
+        assert sc.sun1 @ n > math.cos(math.radians(80)) - 1e-9 and sc.sun2 @ n > math.cos(math.radians(80)) - 1e-9
         for pose in (sc.pose1, sc.pose2):
             z = pose.R[:, 2]  # body z in the camera frame points up: -y, no x component
             assert abs(z[0]) < 1e-9 and z[1] <= 0

@@ -312,10 +312,13 @@ def test_small_search_with_failures_writes_table_and_plots(tmp_path, ray_root):
     assert status.count("ERROR") == 1 and status.count("TERMINATED") == 8, status
     failed = next(t for t in trials if t["status"] == "ERROR")
     assert "synthetic failure at step 5" in failed["error"]
-    # the trial that failed once was retried from its step-4 checkpoint and finished
+    # the trial that failed once was retried from its step-4 checkpoint and finished; the other one
+    # was tried 1 + max_failures = 2 times
     rows = [json.loads(line) for t in trials for line in (out / "ray" / t["dir"] / "result.json").read_text().splitlines()]
     retried = {r["trial_id"] for r in rows if r["resumed_from_step"] == 4}
-    assert len(retried) == 2 and failed["trial_id"] in retried  # both failing trials restarted at step 4
+    assert len(retried) == 1 and failed["trial_id"] not in retried
+    assert next(t for t in trials if t["trial_id"] in retried)["last_step"] >= 6
+    assert sorted(int(f.read_text()) for f in markers.glob("*.failures")) == [1, 2]
     # ASHA: trials are stopped only at decision steps 2 and 6; some ran to r_max = 18
     ok = [t for t in trials if t["status"] == "TERMINATED"]
     assert all(t["last_step"] in (2, 6, 18) for t in ok) and any(t["last_step"] == 18 for t in ok)

@@ -91,6 +91,7 @@ def prepare(input_dir: str | Path, out: str | Path, cfg: PrepareConfig = Prepare
     Returns the summary (also written to ``out/prepare_summary.json``)."""
     from astrofeat.data.geometry_from_shape import backplanes_from_shape, shadow_mask, surface_function
     from astrofeat.data.missions import MissionReadError, find_products, read_mission, unreadable_files
+    from astrofeat.data.missions.spice import normalize_body
     from astrofeat.data.preprocess import TARGET_RADIUS_PX, rejection_reason, stretch_to_uint8
 
     input_dir, out = Path(input_dir), Path(out)
@@ -128,6 +129,9 @@ def prepare(input_dir: str | Path, out: str | Path, cfg: PrepareConfig = Prepare
             continue
         if m.image is None:
             rejected.append((str(path), "no-image", f"{path}: pose-only product (no image data)"))
+            continue
+        if cfg.body and m.body and normalize_body(m.body) != normalize_body(cfg.body):
+            rejected.append((str(path), "other-body", f"{path}: target {m.body!r}, this dataset is of {cfg.body!r}"))
             continue
         if m.extra.get("sensor") == "line-scan":
             rejected.append((str(path), "unsupported", f"{path}: line-scan sensor, not a framing camera"))

@@ -56,7 +56,9 @@ class PoseConfig:
     max_orientation_error_deg: float = 20.0  # larger -> failure
     ransac_iterations: int = 10000
     ransac_confidence: float = 0.9999
-    usac: bool = True  # OpenCV's USAC (MAGSAC++ scoring) where available, else classic RANSAC (AP3P)
+    # classic RANSAC with the AP3P minimal solver; True = OpenCV's USAC (MAGSAC++), which in OpenCV 5.1
+    # converged to poses 20-70 deg off on narrow-FOV (NEAR MSI) Eros renders where classic RANSAC is right
+    usac: bool = False
     loss_scale_px: float = 1.0  # delta of the pseudo-Huber loss of the pose-only bundle adjustment, pixels
     gt_max_points: int = 20000  # ground truth: subsample when more correspondences than this ...
     gt_target_points: int = 10000  # ... by taking every k = floor(n / gt_target_points)-th one

@@ -6,6 +6,7 @@ run is built, so they are strict too. Paper values (sec. V-A, Tables 4-6) are in
 """
 from __future__ import annotations
 
+import inspect
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, List, Optional, Sequence
@@ -15,6 +16,11 @@ from astrofeat.data.augment import AugmentConfig
 from astrofeat.world.job import RenderConfig
 
 LOSSES = ("r2d2", "disk", "distill")
+
+
+@dataclass
+class NoLossConfig:
+    """The config of a loss without hyperparameters: no keys."""
 
 
 def loss_schema(name: str) -> tuple[type, type]:
@@ -28,10 +34,26 @@ def loss_schema(name: str) -> tuple[type, type]:
 
         return DISKLoss, DISKLossConfig
     if name == "distill":
-        from astrofeat.losses.distill import DistillLoss, DistillLossConfig
+        from astrofeat.losses import distill
 
-        return DistillLoss, DistillLossConfig
+        # eq. 13 has no hyperparameters (w1, w2 are learned); an empty config keeps the section strict
+        return distill.DistillLoss, getattr(distill, "DistillLossConfig", NoLossConfig)
     raise ValueError(f"loss.name: {name!r} is not one of {LOSSES}")
+
+
+def build_loss(cfg: "TrainConfig"):
+    """The loss named by ``cfg.loss`` with its strict typed config."""
+    cls, schema = loss_schema(cfg.loss.name)
+    loss_cfg = load_config(schema, base=dict(cfg.loss.config or {}))
+    return cls(loss_cfg) if inspect.signature(cls).parameters else cls()
+
+
+def call_loss(loss, *outputs, step: int, generator=None):
+    """``loss(*outputs[, step][, generator=])`` with the arguments its ``forward`` takes: the HAFE
+    losses take ``(out1, out2, aflow, step, generator)``, eq. 13 ``(student, teacher)``."""
+    params = inspect.signature(loss.forward).parameters
+    args = list(outputs) + ([step] if "step" in params else [])
+    return loss(*args, **({"generator": generator} if "generator" in params and generator is not None else {}))
 
 
 @dataclass

@@ -22,7 +22,6 @@ logs and saves. On a CPU one process is used.
 from __future__ import annotations
 
 import contextlib
-import inspect
 import json
 import math
 import os
@@ -34,11 +33,11 @@ from typing import Callable
 import torch
 from torch.utils.data import DataLoader
 
-from astrofeat.config import load_config, save_config, to_dict
+from astrofeat.config import save_config, to_dict
 from astrofeat.data.torch_datasets import (PairTrainingSet, PairValidationSet, SingleImageSet, StreamSampler,
                                            collate, worker_init_fn)
 from astrofeat.io import atomic_write_text
-from astrofeat.train.config import TrainConfig, loss_schema
+from astrofeat.train.config import TrainConfig, build_loss, call_loss
 from astrofeat.train.logs import CsvLog, summary_writer
 from astrofeat.train.runtime import hardware_description, step_seed, use_bf16
 from astrofeat.train.state import STATE_FILE, load_trainer_state, save_trainer_state
@@ -60,12 +59,6 @@ def config_differences(a: dict, b: dict, prefix: str = "") -> list[str]:
         elif va != vb:
             out.append(key)
     return out
-
-
-def build_loss(cfg: TrainConfig) -> torch.nn.Module:
-    """The loss named by ``cfg.loss`` with its strict typed config."""
-    cls, schema = loss_schema(cfg.loss.name)
-    return cls(load_config(schema, base=dict(cfg.loss.config or {})))
 
 
 class Trainer:
@@ -122,7 +115,6 @@ class Trainer:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
         self.generator = torch.Generator()
-        self._loss_takes_generator = "generator" in inspect.signature(self.loss.forward).parameters
 
         self._build_data()
         self._resumed, self._logs_opened = bool(resume), False
@@ -257,13 +249,12 @@ class Trainer:
             b = aflow.shape[0]
             out1 = {k: v[:b] for k, v in out.items()}
             out2 = {k: v[b:] for k, v in out.items()}
-            kwargs = {"generator": self.generator} if self._loss_takes_generator else {}
-            return self.loss(out1, out2, aflow, t, **kwargs)
+            return call_loss(self.loss, out1, out2, aflow, step=t, generator=self.generator)
         with torch.no_grad(), self._autocast():
             t_out = self.teacher(self._prepare(batch["teacher"]))
         with self._autocast():
             s_out = self.net(self._prepare(batch["student"]))
-        return self.loss(s_out, t_out, t)
+        return call_loss(self.loss, s_out, t_out, step=t)
 
     def _all_finite(self, flag: bool) -> bool:
         if self.world == 1:
@@ -461,4 +452,4 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, until: int | 
     return summary
 
 
-__all__ = ["Trainer", "train", "build_loss", "config_differences"]
+__all__ = ["Trainer", "train", "config_differences"]

@@ -19,6 +19,7 @@ from astrofeat.eval.config import DetectConfig, MatchConfig
 from astrofeat.eval.detect import Level, feature_budget, sparse_from_levels
 from astrofeat.eval.match import match_features
 from astrofeat.eval.metrics import match_metrics
+from astrofeat.train.config import call_loss
 
 
 def _batches(dataset, batch: int) -> Iterable[list[dict]]:
@@ -99,7 +100,7 @@ def distill_loss(student: torch.nn.Module, teacher: torch.nn.Module, loss: torch
             with autocast():
                 t_out = teacher(x)
                 s_out = student(x)
-                total, terms = loss(s_out, t_out, step)
+                total, terms = call_loss(loss, s_out, t_out, step=step)
             k = len(items)
             for key, v in {"loss": float(total), **terms}.items():
                 totals[key] = totals.get(key, 0.0) + float(v) * k

@@ -48,6 +48,7 @@ class RenderConfig:
     hapke_sigma2: variance of the per-pair log-normal factor on each Hapke parameter (sec. IV-C).
     flow: ``exact`` (reprojection + ray visibility) or ``kdtree`` (sec. IV-B on the backplanes).
     min_body_fraction: each image must show the body on at least this fraction of its pixels.
+    min_lit_fraction: ... and sunlit surface on at least this fraction.
     min_correspondences: a pair needs at least this fraction of image 1's pixels matched.
     max_tries: scenario redraws per pair before the configuration is declared impossible.
     split_val: fraction of pairs in the val split (the rest train).
@@ -70,6 +71,7 @@ class RenderConfig:
     hapke_sigma2: float = 0.2
     flow: str = "exact"
     min_body_fraction: float = 0.02
+    min_lit_fraction: float = 0.01
     min_correspondences: float = 0.005
     max_tries: int = 50
     split_val: float = 0.1
@@ -90,6 +92,7 @@ class RenderConfig:
         need(self.backplanes in ("basic", "all"), f"backplanes must be 'basic' or 'all', got {self.backplanes!r}")
         need(0 <= self.split_val < 1, f"split_val must be in [0, 1), got {self.split_val}")
         need(0 <= self.min_body_fraction < 1, f"min_body_fraction must be in [0, 1), got {self.min_body_fraction}")
+        need(0 <= self.min_lit_fraction < 1, f"min_lit_fraction must be in [0, 1), got {self.min_lit_fraction}")
         need(0 <= self.min_correspondences < 1, f"min_correspondences must be in [0, 1), got {self.min_correspondences}")
         need(self.workers >= 1, f"workers must be >= 1, got {self.workers}")
         need(self.max_tries >= 1, f"max_tries must be >= 1, got {self.max_tries}")
@@ -187,6 +190,15 @@ class RenderedPair:
     hapke: object
 
 
+def _frame_problem(frame, cfg: RenderConfig) -> str | None:
+    if frame.mask.mean() < cfg.min_body_fraction:
+        return "shows too little of the body"
+    # an unlit view would come out of eq. 15 as stretched noise
+    if (frame.mask & ~frame.shadow).mean() < cfg.min_lit_fraction:
+        return "is almost all in shadow"
+    return None
+
+
 def render_pair_arrays(cfg: RenderConfig, index: int) -> RenderedPair:
     """Render pair ``index`` of ``cfg`` in memory (deterministic in ``cfg.seed`` and ``index``).
 
@@ -214,12 +226,12 @@ def render_pair_arrays(cfg: RenderConfig, index: int) -> RenderedPair:
         params = HapkeParams().perturbed(rng, cfg.hapke_sigma2)
         brdf = hapke(params)
         f1 = renderer.render(camera, sc.pose1, sc.sun1, brdf)
-        if f1.mask.mean() < cfg.min_body_fraction:
-            reasons.append("image 1 shows too little of the body")
+        if (bad := _frame_problem(f1, cfg)):
+            reasons.append(f"image 1 {bad}")
             continue
         f2 = renderer.render(camera, sc.pose2, sc.sun2, brdf)
-        if f2.mask.mean() < cfg.min_body_fraction:
-            reasons.append("image 2 shows too little of the body")
+        if (bad := _frame_problem(f2, cfg)):
+            reasons.append(f"image 2 {bad}")
             continue
         if cfg.flow == "exact":
             flow = exact_flow(f1.xyz, camera, sc.pose2, renderer=renderer, face1=f1.face)
@@ -237,7 +249,8 @@ def render_pair_arrays(cfg: RenderConfig, index: int) -> RenderedPair:
     common = max(set(reasons), key=reasons.count) if reasons else "scenario"
     raise ScenarioError(
         f"pair {index}: no acceptable pair of body {body.name!r} in {cfg.max_tries} draws "
-        f"(most often: {common}); check size, camera, close_up, min_body_fraction={cfg.min_body_fraction} "
+        f"(most often: {common}); check size, camera, close_up, min_body_fraction={cfg.min_body_fraction}, "
+        f"min_lit_fraction={cfg.min_lit_fraction} "
         f"and min_correspondences={cfg.min_correspondences}")
 
 

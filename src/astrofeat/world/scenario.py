@@ -95,6 +95,7 @@ class ScenarioConfig:
     close_up: probability that the first image is a surface close-up instead of the whole body.
     close_up_altitude: close-up camera height above the target point, in body radii.
     close_up_tilt_deg: largest angle between the close-up viewing direction and the surface normal.
+    close_up_max_incidence_deg: largest Sun incidence angle at a close-up's target, both images.
     roll_change_deg: largest extra roll of camera 2 about its boresight.
     upright: roll both cameras so the body +z axis points up in the image (sec. IV-B rotation,
         done exactly in the render instead of by warping).
@@ -112,6 +113,7 @@ class ScenarioConfig:
     close_up: float = 0.0
     close_up_altitude: tuple[float, float] = (0.3, 1.0)
     close_up_tilt_deg: float = 30.0
+    close_up_max_incidence_deg: float = 80.0
     roll_change_deg: float = 0.0
     upright: bool = False
     max_tries: int = 200
@@ -140,6 +142,8 @@ class ScenarioConfig:
         a0, a1 = self.close_up_altitude
         need(0 < a0 <= a1, f"close_up_altitude {self.close_up_altitude} must be 0 < lo <= hi (body radii)")
         need(0 <= self.close_up_tilt_deg < 90, f"close_up_tilt_deg {self.close_up_tilt_deg} must be in [0, 90)")
+        need(0 < self.close_up_max_incidence_deg <= 90,
+             f"close_up_max_incidence_deg {self.close_up_max_incidence_deg} must be in (0, 90]")
         need(0 <= self.roll_change_deg <= 180, f"roll_change_deg {self.roll_change_deg} must be in [0, 180]")
         need(self.max_tries >= 1, f"max_tries {self.max_tries} must be >= 1")
         self.light_mix = LightMix.parse(self.light)
@@ -346,7 +350,15 @@ def sample_pair(rng: np.random.Generator, scene, camera: Camera, cfg: ScenarioCo
         pose1 = _pose_looking(target, u1, d1, R1)
         if not _camera_ok(scene, pose1, target, tface):
             continue
-        sun1 = sun_in_cap(rng, u1, cfg.phase_range_deg)
+        # a close-up needs the Sun above the target's horizon, not only a phase in range
+        n_target = scene.face_normals[tface] if close else None
+        cos_i_min = math.cos(math.radians(cfg.close_up_max_incidence_deg))
+        for _ in range(64):
+            sun1 = sun_in_cap(rng, u1, cfg.phase_range_deg)
+            if n_target is None or sun1 @ n_target >= cos_i_min:
+                break
+        else:
+            continue
 
         vc = math.radians(rng.uniform(*cfg.view_change_deg))
         Q = rotation_about(_perpendicular(u1, rng), vc)
@@ -381,6 +393,8 @@ def sample_pair(rng: np.random.Generator, scene, camera: Camera, cfg: ScenarioCo
                     break
             if sun2 is None:
                 continue
+        if n_target is not None and sun2 @ n_target < cos_i_min:
+            continue
         pos1, pos2 = np.asarray(pose1.position), np.asarray(pose2.position)
         r1, r2 = np.linalg.norm(pos1), np.linalg.norm(pos2)
         return PairScenario(

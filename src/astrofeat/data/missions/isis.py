@@ -31,7 +31,7 @@ import numpy as np
 
 from astrofeat.data.missions.base import (MissionImage, MissionReadError, OpenCVDistortion, camera_axes_from_focal_plane,
                                           flip_rows_camera, parse_pvl, pose_from_j2000, require, unit)
-from astrofeat.data.missions.spice import parse_utc, read_text_kernel, utc_to_et
+from astrofeat.data.missions.spice import normalize_body, parse_utc, read_text_kernel, utc_to_et
 from astrofeat.geometry import Camera, quat_normalize, quat_to_matrix
 
 _PIXEL_TYPES = {"UnsignedByte": "u1", "SignedWord": "i2", "UnsignedWord": "u2", "SignedInteger": "i4",
@@ -265,7 +265,7 @@ def read_isis(path: str | Path, kernels: list[str | Path] | None = None, isd: st
     ns, nl = int(require(dims, "Samples", path, "Dimensions/")), int(require(dims, "Lines", path, "Dimensions/"))
     inst = require(cube, "Instrument", path, "IsisCube/")
     instrument = str(inst.get("InstrumentId", ""))
-    body = str(inst.get("TargetName", "")).lower()
+    body = normalize_body(str(inst.get("TargetName", "")))
     kern = cube.get("Kernels", {})
     code = kern.get("NaifFrameCode") if kern else None
     pool = _kernel_pool(label, path, [Path(k) for k in (kernels or [])])

@@ -34,7 +34,7 @@ import numpy as np
 
 from astrofeat.data.missions.base import MissionImage, MissionReadError, parse_pvl, require, unit
 from astrofeat.data.missions.instruments import find_detector
-from astrofeat.data.missions.spice import (body_constants, parse_utc, radec_to_vector, read_text_kernel, rot_axis,
+from astrofeat.data.missions.spice import (body_constants, normalize_body, parse_utc, radec_to_vector, read_text_kernel, rot_axis,
                                            utc_to_et)
 from astrofeat.geometry import Pose, quat_to_matrix
 
@@ -252,7 +252,7 @@ def read_pds3(path: str | Path, with_image: bool = True, surface: SurfaceFn | No
     host = str(_value(label, "INSTRUMENT_HOST_NAME") or _value(label, "INSTRUMENT_HOST_ID") or
                _value(label, "SPACECRAFT_NAME") or "")
     inst = str(_value(label, "INSTRUMENT_ID") or _value(label, "INSTRUMENT_NAME") or "")
-    target = str(_value(label, "TARGET_NAME") or "").strip().lower()
+    target = normalize_body(str(_value(label, "TARGET_NAME") or ""))
     obj = label.get("IMAGE")
     if obj is None:
         raise MissionReadError(path, "IMAGE", "missing keyword (no IMAGE object)", "missing-keyword")
@@ -312,7 +312,7 @@ def read_pds3(path: str | Path, with_image: bool = True, surface: SurfaceFn | No
         position = _position(label, path, R_bc, body_from_j2000, consts, surface, extra)
         if position is not None:
             pose = Pose.from_matrix(R_bc, position)
-    return MissionImage(id=path.stem.lower(), image=image, camera=camera, pose=pose, sun=sun, body=target,
+    return MissionImage(id=path.stem, image=image, camera=camera, pose=pose, sun=sun, body=target,
                         instrument=inst, source=path, time=t_mid.isoformat(), et=et, extra=extra)
 
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from astrofeat.data.missions.base import MissionImage, MissionReadError
 from astrofeat.data.missions.instruments import find_detector
-from astrofeat.data.missions.spice import parse_utc, utc_to_et
+from astrofeat.data.missions.spice import normalize_body, parse_utc, utc_to_et
 
 
 def _text(root, path: str) -> str | None:
@@ -59,7 +59,7 @@ def read_pds4(path: str | Path) -> MissionImage:
     t0 = parse_utc(start, f"{path}: start_date_time")
     stop = _text(root, "Observation_Area/Time_Coordinates/stop_date_time")
     t_mid = t0 + (parse_utc(stop, f"{path}: stop_date_time") - t0) / 2 if stop else t0
-    target = (_text(root, "Observation_Area/Target_Identification/name") or "").lower()
+    target = normalize_body(_text(root, "Observation_Area/Target_Identification/name") or "")
     host = _text(root, "Observation_Area/Investigation_Area/name") or ""
     inst = ""
     for comp in root.findall("Observation_Area/Observing_System/Observing_System_Component"):

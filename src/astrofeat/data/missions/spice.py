@@ -110,13 +110,20 @@ BODIES: dict[str, BodyConstants] = {
     "itokawa": BodyConstants("itokawa", 2025143, (90.02564, 0, 0), (-67.02704, 0, 0), (129.73, 712.1437611, 0),
                              (0.274, 0.156, 0.138)),
 }
-_ALIASES = {"433 eros": "eros", "101955 bennu": "bennu", "25143 itokawa": "itokawa"}
+
+
+def normalize_body(name: str) -> str:
+    """A label's target name as a short key: ``"25143 ITOKAWA"`` -> ``itokawa``, ``Bennu`` -> ``bennu``."""
+    toks = str(name).strip().strip("\"'").lower().replace("_", " ").split()
+    if len(toks) > 1 and toks[0].isdigit():
+        toks = toks[1:]
+    return "-".join(toks)
 
 
 def body_constants(name: str, kernel_pool: dict | None = None) -> BodyConstants | None:
     """Constants of body ``name`` from a loaded text-kernel pool (``BODY<id>_POLE_RA`` ...) when it has
     them, else from :data:`BODIES`; None when neither knows the body."""
-    key = _ALIASES.get(name.strip().lower(), name.strip().lower())
+    key = normalize_body(name)
     known = BODIES.get(key)
     if kernel_pool:
         ids = [int(m.group(1)) for k in kernel_pool for m in [re.match(r"BODY(-?\d+)_POLE_RA$", k)] if m]
