@@ -5,7 +5,7 @@ sphere (astrofeat.eval.analytic), which has exact xyz backplanes, so the ground-
 at 0.75 px + BA on >= 10^4 correspondences per pair) is part of the timed work. Building the
 dataset is not timed.
 
-    python benchmarks/bench_eval.py [--pairs 100] [--size 512] [--keep DIR]
+    python benchmarks/bench_eval.py [--pairs 100] [--size 512] [--keep DIR] [--dataset DIR/dataset]
 
 Prints a Markdown block for benchmarks/results/eval.md.
 """
@@ -26,6 +26,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--method", default="rootsift")
     ap.add_argument("--keep", type=Path, default=None, help="keep dataset and outputs here")
+    ap.add_argument("--dataset", type=Path, default=None, help="reuse a dataset built by an earlier --keep run")
     args = ap.parse_args()
 
     from astrofeat.eval.analytic import build_sphere_dataset
@@ -35,8 +36,8 @@ def main() -> None:
     work = args.keep or Path(tempfile.mkdtemp(prefix="bench_eval_"))
     try:
         t0 = time.perf_counter()
-        root = build_sphere_dataset(work / "dataset", n_pairs=args.pairs, size=args.size, seed=0, partners=2,
-                                    view_change_deg=(5.0, 30.0))
+        root = args.dataset or build_sphere_dataset(work / "dataset", n_pairs=args.pairs, size=args.size, seed=0,
+                                                    partners=2, view_change_deg=(5.0, 30.0))
         t_build = time.perf_counter() - t0
 
         cpu0 = time.process_time()

@@ -15,9 +15,12 @@ ort = pytest.importorskip("onnxruntime")
 torch.set_num_threads(2)
 
 # every distinct network graph: the two U-Net heads, R2D2-VGG gray / RGB with softmax head, and the
-# three LAFE backbones (lafe = lafe-mn3 without descriptor SE, lafe-sm = lafe-mn2; SE covered on mn3)
-CASES = {"hafe-r2d2": [], "hafe-disk": [], "r2d2-vgg": [], "r2d2-orig": [], "lafe-mn2": [],
-         "lafe-mn3": ["desc_se=true"], "lafe-en0": []}
+# three LAFE backbones (lafe = lafe-mn3 without descriptor SE, lafe-sm = lafe-mn2; SE covered on mn3).
+# torch.export with symbolic shapes costs 5-25 s of CPU per network, so the default run exports one
+# graph of each family (U-Net with internal padding, dilated VGG, LAFE) and `-m slow` the others.
+CASES = {"hafe-r2d2": [], "r2d2-orig": [], "lafe-mn3": ["desc_se=true"],
+         "hafe-disk": [], "r2d2-vgg": [], "lafe-mn2": [], "lafe-en0": []}
+SLOW = {"hafe-disk", "r2d2-vgg", "lafe-mn2", "lafe-en0"}
 CHECKS = [(1, 64, 72), (3, 72, 80)]  # batch and sizes other than the batch-2 64x64 export example
 
 
@@ -43,7 +46,7 @@ def exported(tmp_path_factory: pytest.TempPathFactory):
     return get
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in CASES])
 def test_onnx_matches_torch(exported, name: str) -> None:
     model, path, used, session = exported(name)
     assert used == "dynamo"
@@ -62,7 +65,7 @@ def test_onnx_matches_torch(exported, name: str) -> None:
 
 
 def test_lafe_graph_has_no_resize(exported) -> None:
-    _, path, _, session = exported("lafe-mn2")
+    _, path, _, session = exported("lafe-mn3")
     ops = {n.op_type for n in onnx.load(str(path)).graph.node}
     assert "Resize" not in ops and "DepthToSpace" in ops
     des = session.run(["des"], {"image": np.zeros((1, 1, 512, 512), np.float32)})[0]

@@ -253,10 +253,13 @@ def test_configs_are_strict(tiny, tmp_path):
         load_train_config(None, overrides(tiny, **{"loss.config.alphaa": 0.2}))
     with pytest.raises(ConfigError, match="descriptor_dimm"):
         load_train_config(None, overrides(tiny, **{"model.config.descriptor_dimm": 64}))
-    cfg = load_train_config(None, overrides(tiny, **NARROW, **{"loss.config.alpha": 0.3}))
+    # data.render (ignored while data.datasets is set) holds a tuple field: resume must compare it as saved
+    cfg = load_train_config(None, overrides(tiny, **NARROW, **{"loss.config.alpha": 0.3, "data.render.pairs": 2}))
     assert cfg.loss.config["alpha"] == 0.3 and cfg.loss.config["r_neg"] == 19  # defaults filled in
     Trainer(cfg, tmp_path / "run").fit(until=2)
-    changed = load_train_config(None, overrides(tiny, **NARROW, **{"loss.config.alpha": 0.4, "train.steps": 30}))
+    assert Trainer(cfg, tmp_path / "run", resume=True).step == 2
+    changed = load_train_config(None, overrides(tiny, **NARROW, **{"loss.config.alpha": 0.4, "train.steps": 30,
+                                                               "data.render.pairs": 2}))
     with pytest.raises(ValueError, match="loss.config.alpha"):
         Trainer(changed, tmp_path / "run", resume=True)
     assert config_differences({"a": {"b": 1, "c": 2}}, {"a": {"b": 1, "c": 3}}) == ["a.c"]

@@ -8,6 +8,7 @@ temporary folders each test gives them (never by name: other Ray users may share
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -37,47 +38,57 @@ ASTROFEAT = Path(sys.executable).parent / "astrofeat"
 # ------------------------------------------------------------------ Ray process bookkeeping
 
 
-def ray_processes(root: str | Path) -> list[int]:
-    """PIDs of processes whose command line mentions ``root`` (Ray's temp dir), and their children."""
-    import psutil
-
-    root = str(root)
-    found = set()
-    for p in psutil.process_iter(["pid", "cmdline"]):
-        try:
-            if any(root in a for a in (p.info["cmdline"] or [])):
-                found.add(p.pid)
-                found.update(c.pid for c in p.children(recursive=True))
-        except psutil.Error:
+def _process_table() -> dict[int, tuple[int, list[str]]]:
+    """pid -> (parent pid, command line) of every process, from /proc."""
+    table = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
             continue
+        try:
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat[stat.rindex(")") + 2:].split()[1])
+        table[int(d.name)] = (ppid, [c.decode(errors="replace") for c in cmd if c])
+    return table
+
+
+def ray_processes(root: str | Path) -> list[int]:
+    """PIDs of processes whose command line mentions ``root`` (Ray's temp dir), and their descendants."""
+    root, table = str(root), _process_table()
+    found = {pid for pid, (_, cmd) in table.items() if any(root in a for a in cmd)}
+    grew = True
+    while grew:
+        more = {pid for pid, (ppid, _) in table.items() if ppid in found} - found
+        found |= more
+        grew = bool(more)
     return sorted(found - {os.getpid()})
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rindex(")") + 2] != "Z"
 
 
 def stop_processes(pids: list[int], grace: float = 5.0) -> None:
     """SIGTERM the given processes (ours, by pid), then SIGKILL what is left after ``grace`` s."""
-    import psutil
-
-    procs = []
     for pid in pids:
-        try:
-            procs.append(psutil.Process(pid))
-        except psutil.NoSuchProcess:
-            continue
-    for p in procs:
-        with_ignored(p.terminate)
-    _, alive = psutil.wait_procs(procs, timeout=grace)
-    for p in alive:
-        with_ignored(p.kill)
-    psutil.wait_procs(alive, timeout=5)
-
-
-def with_ignored(fn) -> None:
-    import psutil
-
-    try:
-        fn()
-    except psutil.Error:
-        pass
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGTERM)
+    deadline = time.time() + grace
+    while time.time() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.2)
+    for pid in pids:
+        if _alive(pid):
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+    deadline = time.time() + 5
+    while time.time() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.2)
 
 
 def wait_gone(root: Path, timeout: float = 20.0) -> list[int]:

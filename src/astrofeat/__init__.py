@@ -8,7 +8,7 @@ __version__ = "0.1.0"
 
 from astrofeat.features import Extractor, Features  # noqa: E402
 
-__all__ = ["Extractor", "Features", "load", "__version__"]
+__all__ = ["Extractor", "Features", "extractor", "load", "match", "__version__"]
 
 
 def load(name_or_path, device: str = "cpu"):
@@ -16,3 +16,18 @@ def load(name_or_path, device: str = "cpu"):
     from astrofeat.models.registry import load as _load
 
     return _load(name_or_path, device=device)
+
+
+def extractor(model: str = "lafe", **settings):
+    """An Extractor (``.extract(image) -> Features``) for a shipped name, checkpoint, ``.onnx`` file or
+    baseline; see :func:`astrofeat.deploy.api.extractor` for the settings."""
+    from astrofeat.deploy.api import extractor as _extractor
+
+    return _extractor(model, **settings)
+
+
+def match(f1, f2, ratio=None, mutual: bool = True):
+    """(M, 2) matches between two Features (mutual nearest neighbours); see :func:`astrofeat.deploy.api.match`."""
+    from astrofeat.deploy.api import match as _match
+
+    return _match(f1, f2, ratio=ratio, mutual=mutual)

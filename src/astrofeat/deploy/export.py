@@ -22,7 +22,7 @@ class ExportResult:
     path: Path
     architecture: str
     precision: str
-    exporter: str
+    exporter: str  # the torch exporter that produced the graph
     metadata: dict
     quantization: dict = field(default_factory=dict)
     fidelity: dict = field(default_factory=dict)
@@ -79,11 +79,13 @@ def load_network(spec, random_init: bool = False):
 
 def export_model(spec, out: str | Path, int8: bool = False, calibration: str | Path | None = None,
                  calibration_images: int = 32, calibration_size: int | None = 512, calibration_method: str = "minmax",
-                 per_channel: bool = True, random_init: bool = False, opset: int = 18, seed: int = 0) -> ExportResult:
+                 per_channel: bool = True, random_init: bool = False, opset: int = 18, seed: int = 0,
+                 exporter: str = "dynamo") -> ExportResult:
     """Export network ``spec`` to ``out`` (.onnx): fp32, or with ``int8`` statically quantised on
     ``calibration_images`` images drawn from ``calibration`` (a pair dataset, folder, list or glob).
 
-    For int8 the result also holds the int8-vs-fp32 fidelity on those calibration images
+    ``exporter``: ``"dynamo"`` (torch.export, the default) or ``"torchscript"`` (much faster to run,
+    same outputs). For int8 the result also holds the int8-vs-fp32 fidelity on those calibration images
     (:func:`astrofeat.deploy.quantize.compare_precisions`).
     """
     from astrofeat.deploy.onnx_export import export_onnx
@@ -104,7 +106,7 @@ def export_model(spec, out: str | Path, int8: bool = False, calibration: str | P
     work = Path(tempfile.mkdtemp(prefix="astrofeat_export_"))
     try:
         fp32 = work / "fp32.onnx"
-        exporter = export_onnx(model, fp32, opset=opset)
+        exporter = export_onnx(model, fp32, opset=opset, exporter=exporter)
         write_metadata(fp32, meta)
         out.parent.mkdir(parents=True, exist_ok=True)
         if not int8:

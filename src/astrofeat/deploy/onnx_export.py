@@ -33,12 +33,13 @@ class _TupleOutput(nn.Module):
 
 
 def export_onnx(model: nn.Module, path: str | Path, opset: int = 18, example_size: tuple[int, int] = (64, 64),
-                max_size: int = 8192, allow_fallback: bool = True) -> str:
+                max_size: int = 8192, allow_fallback: bool = True, exporter: str = "dynamo") -> str:
     """Export ``model`` (a :class:`~astrofeat.models.base.DenseFeatureNet`) to ONNX at ``path``.
 
     ``example_size``: (H, W) of the batch-2 example traced, multiples of 16 (any valid size would do);
     ``max_size``: the largest H or W the graph accepts. Returns ``"dynamo"`` or ``"torchscript"``, the
     exporter that produced the file. The model is exported in eval mode, on CPU, in float32.
+    ``exporter="torchscript"`` skips torch.export (seconds instead of minutes on a slow CPU; same outputs).
     """
     import onnx
 
@@ -46,26 +47,26 @@ def export_onnx(model: nn.Module, path: str | Path, opset: int = 18, example_siz
     h, w = example_size
     if h % 16 or w % 16:
         raise ValueError(f"export_onnx: example_size must be multiples of 16, got {example_size}")
+    if exporter not in ("dynamo", "torchscript"):
+        raise ValueError(f"export_onnx: exporter must be 'dynamo' or 'torchscript', got {exporter!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
     was_training = model.training
     wrapped = _TupleOutput(model.eval()).eval().to("cpu", torch.float32)
     example = (torch.rand(2, 1, h, w),)
-    used = "dynamo"
+    used = exporter
     try:
-        try:
-            _export_dynamo(wrapped, example, path, opset, max_size)
-        except Exception as e:  # noqa: BLE001 - any exporter failure sends us to the fallback
-            if not allow_fallback:
-                raise
-            log.warning("torch.export-based ONNX export failed (%s: %s); using the TorchScript exporter",
-                        type(e).__name__, str(e).splitlines()[0] if str(e) else "")
-            used = "torchscript"
-            torch.onnx.export(wrapped, example, str(path), opset_version=opset, input_names=[INPUT_NAME],
-                              output_names=list(OUTPUT_NAMES), dynamo=False,
-                              dynamic_axes={INPUT_NAME: {0: "batch", 2: "height", 3: "width"},
-                                            "des": {0: "batch", 2: "des_height", 3: "des_width"},
-                                            "det": {0: "batch", 2: "height", 3: "width"},
-                                            "qlt": {0: "batch", 2: "height", 3: "width"}})
+        if exporter == "torchscript":
+            _export_torchscript(wrapped, example, path, opset)
+        else:
+            try:
+                _export_dynamo(wrapped, example, path, opset, max_size)
+            except Exception as e:  # noqa: BLE001 - any exporter failure sends us to the fallback
+                if not allow_fallback:
+                    raise
+                log.warning("torch.export-based ONNX export failed (%s: %s); using the TorchScript exporter",
+                            type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+                used = "torchscript"
+                _export_torchscript(wrapped, example, path, opset)
     finally:
         model.train(was_training)
     graph = onnx.load(str(path))
@@ -75,6 +76,15 @@ def export_onnx(model: nn.Module, path: str | Path, opset: int = 18, example_siz
         raise RuntimeError(f"{path}: exported outputs {names}, expected {OUTPUT_NAMES}")
     log.info("exported %s with the %s exporter (opset %d)", path, used, opset)
     return used
+
+
+def _export_torchscript(wrapped: nn.Module, example: tuple[torch.Tensor], path: Path, opset: int) -> None:
+    torch.onnx.export(wrapped, example, str(path), opset_version=opset, input_names=[INPUT_NAME],
+                      output_names=list(OUTPUT_NAMES), dynamo=False,
+                      dynamic_axes={INPUT_NAME: {0: "batch", 2: "height", 3: "width"},
+                                    "des": {0: "batch", 2: "des_height", 3: "des_width"},
+                                    "det": {0: "batch", 2: "height", 3: "width"},
+                                    "qlt": {0: "batch", 2: "height", 3: "width"}})
 
 
 def _export_dynamo(wrapped: nn.Module, example: tuple[torch.Tensor], path: Path, opset: int, max_size: int) -> None:

@@ -23,7 +23,8 @@ def ground_truth_positions(kp1: np.ndarray, flow: np.ndarray, size2: tuple[int, 
     flow = np.asarray(flow)
     h1, w1 = flow.shape[:2]
     out = np.full((len(kp1), 2), np.nan)
-    px, py = np.rint(kp1[:, 0]).astype(np.int64), np.rint(kp1[:, 1]).astype(np.int64)
+    # nearest pixel, halves rounded up (rint would round them to even)
+    px, py = np.floor(kp1[:, 0] + 0.5).astype(np.int64), np.floor(kp1[:, 1] + 0.5).astype(np.int64)
     inside = (px >= 0) & (px < w1) & (py >= 0) & (py < h1)
     out[inside] = flow[py[inside], px[inside]]
     w2, h2 = size2

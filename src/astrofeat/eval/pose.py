@@ -209,7 +209,8 @@ def sample_points3d(xyz: np.ndarray, kp: np.ndarray) -> np.ndarray:
     out = np.full((len(kp), 3), np.nan)
     x, y = kp[:, 0], kp[:, 1]
     inside = (x > -0.5) & (x < w - 0.5) & (y > -0.5) & (y < h - 0.5)
-    xi, yi = np.clip(np.rint(x), 0, w - 1).astype(int), np.clip(np.rint(y), 0, h - 1).astype(int)
+    xi = np.clip(np.floor(x + 0.5), 0, w - 1).astype(int)
+    yi = np.clip(np.floor(y + 0.5), 0, h - 1).astype(int)
     out[inside] = xyz[yi[inside], xi[inside]]
     x0 = np.clip(np.floor(x), 0, max(w - 2, 0)).astype(int)
     y0 = np.clip(np.floor(y), 0, max(h - 2, 0)).astype(int)

@@ -222,7 +222,8 @@ class Trainer:
     def _load_state(self) -> None:
         doc, tensors = load_trainer_state(self.out / "last")
         path = self.out / "last" / STATE_FILE
-        diffs = [k for k in config_differences(doc["config"], to_dict(self.cfg))
+        now = json.loads(json.dumps(to_dict(self.cfg), default=str))  # as saved: tuples become lists
+        diffs = [k for k in config_differences(doc["config"], now)
                  if not any(k == p or (p.endswith(".") and k.startswith(p)) for p in RESUMABLE_CHANGES)]
         if diffs:
             raise ValueError(f"{path}: the run was made with a different config ({', '.join(diffs)}); "

@@ -147,15 +147,13 @@ class ResultsCallback(Callback):
 
 
 def run_trial_entry(config: dict, search: dict, out: str) -> None:
-    """The trainable Ray runs: skips a trial the driver already recorded as finished (a resumed
-    search whose last snapshot predates the trial's end), else :func:`astrofeat.tune.trial.run_trial`."""
+    """The trainable Ray runs: :func:`astrofeat.tune.trial.run_trial`, told whether the driver had
+    already recorded this trial as ended (see the module docstring)."""
     from ray import tune
 
     from astrofeat.tune.trial import run_trial
 
-    if tune.get_context().get_trial_id() in _finished(Path(out)):
-        return
-    run_trial(config, search)
+    run_trial(config, search, finished=_finished(Path(out)).get(tune.get_context().get_trial_id()))
 
 
 def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:

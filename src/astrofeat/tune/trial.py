@@ -76,39 +76,53 @@ def node_info() -> dict[str, Any]:
     return {"node_id": node, "hostname": socket.gethostname(), "pid": os.getpid()}
 
 
-def run_trial(config: dict, search: dict) -> None:
-    """Ray Tune function trainable: ``config`` is the point, ``search`` the resolved search config."""
+def run_trial(config: dict, search: dict, finished: str | None = None) -> None:
+    """Ray Tune function trainable: ``config`` is the point, ``search`` the resolved search config.
+
+    finished: the status the driver recorded for this trial before it was interrupted (a resumed
+    search whose last Ray snapshot predates the trial's end), or None. A TERMINATED trial is not
+    trained again: its last result is reported once more so Ray, ASHA and the optimiser see its score.
+    The same happens when a restored trial's checkpoint is already at the end of its budget.
+    """
     from ray import tune
 
     cfg = load_search_config(None, base=search)
     space = cfg.search_space()
     point = space.coerce({n: config[n] for n in space.names})
-    runner = make_runner(cfg, space)
     metric, sign = cfg.trial.objective_metric, (1.0 if cfg.trial.objective_mode == "max" else -1.0)
     work = Path(tempfile.mkdtemp(prefix="astrofeat-trial-"))
     try:
-        state = {"step": 0, "best": None}
+        state = {"step": 0, "best": None, "last_result": None}
         checkpoint = tune.get_checkpoint()
         if checkpoint is not None:
             checkpoint.to_directory(str(work))
             state = json.loads((work / TRIAL_STATE).read_text())
-        resumed_from = int(state["step"])
-        where = node_info()
-        request = TrialRequest(point, space.overrides(point), cfg.asha.interval, cfg.asha.r_max, work / "runner")
-        for step, metrics in runner(request):
-            if metric not in metrics:
-                raise KeyError(f"the {cfg.trial.runner} runner reported {sorted(metrics)} without the objective "
-                               f"metric {metric!r} (trial.objective_metric)")
-            objective = sign * float(metrics[metric])
-            if math.isfinite(objective) and (state["best"] is None or objective > state["best"]):
-                state["best"] = objective
-            state["step"] = int(step)
-            (work / TRIAL_STATE).write_text(json.dumps(state))
-            result = {f"runner_{k}" if k in RESERVED else k: float(v) for k, v in metrics.items()}
-            result.update(step=int(step), objective=objective,
-                          score=state["best"] if state["best"] is not None else -math.inf,
-                          resumed_from_step=resumed_from, **where)
-            tune.report(result, checkpoint=tune.Checkpoint.from_directory(str(work)))
+        if finished == "ERROR":
+            raise RuntimeError("this trial had failed before the search was interrupted; see its first error")
+        reported = False
+        if finished != "TERMINATED":
+            resumed_from = int(state["step"])
+            where = node_info()
+            runner = make_runner(cfg, space)
+            request = TrialRequest(point, space.overrides(point), cfg.asha.interval, cfg.asha.r_max, work / "runner")
+            for step, metrics in runner(request):
+                if metric not in metrics:
+                    raise KeyError(f"the {cfg.trial.runner} runner reported {sorted(metrics)} without the objective "
+                                   f"metric {metric!r} (trial.objective_metric)")
+                objective = sign * float(metrics[metric])
+                if math.isfinite(objective) and (state["best"] is None or objective > state["best"]):
+                    state["best"] = objective
+                result = {f"runner_{k}" if k in RESERVED else k: float(v) for k, v in metrics.items()
+                          if isinstance(v, (int, float))}
+                result.update(step=int(step), objective=objective,
+                              score=state["best"] if state["best"] is not None else -math.inf,
+                              resumed_from_step=resumed_from, **where)
+                state.update(step=int(step), last_result=result)
+                (work / TRIAL_STATE).write_text(json.dumps(state))
+                tune.report(result, checkpoint=tune.Checkpoint.from_directory(str(work)))
+                reported = True
+        if not reported and state.get("last_result"):
+            tune.report(state["last_result"])  # nothing left to train: Ray must still see the score
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -1,0 +1,73 @@
+"""The few-lines Python API: an extractor by name, path or ONNX file, and matching two feature sets.
+
+::
+
+    import astrofeat
+    from astrofeat.io import read_image
+
+    extractor = astrofeat.extractor("lafe")          # shipped name, checkpoint folder or .onnx file
+    f1 = extractor.extract(read_image("a.png"))     # Features: keypoints (N, 2), descriptors (N, D), ...
+    f2 = extractor.extract(read_image("b.png"))
+    matches = astrofeat.match(f1, f2)               # (M, 2): f1 index, f2 index (mutual nearest neighbours)
+    xy1, xy2 = f1.keypoints[matches[:, 0]], f2.keypoints[matches[:, 1]]
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from astrofeat.eval.config import DetectConfig, MatchConfig
+from astrofeat.features import Extractor, Features
+
+
+def make_extractor(spec, detect: DetectConfig | None = None, threads: int | None = None) -> Extractor:
+    """An :class:`~astrofeat.features.Extractor` for ``spec``: a baseline name (rootsift, sift, orb,
+    akaze), a shipped network name, a checkpoint folder, an ``.onnx`` file or an Extractor.
+
+    ``threads``: CPU threads for inference (None: all cores). For an ONNX file it sets ONNX Runtime's
+    ``intra_op_num_threads`` of this extractor's session; for a torch network it sets torch's
+    process-wide thread count (``torch.set_num_threads``).
+    """
+    from astrofeat.eval.methods import resolve_method
+
+    detect = detect or DetectConfig()
+    if isinstance(spec, str) and spec.lower().endswith(".onnx"):
+        from astrofeat.deploy.onnx_runtime import OnnxExtractor
+
+        return OnnxExtractor(spec, config=detect, threads=threads)
+    ex = resolve_method(spec, detect)
+    if threads and getattr(ex, "model", None) is not None:
+        import torch
+
+        torch.set_num_threads(int(threads))
+    return ex
+
+
+def extractor(model: str = "lafe", max_features: int | None = None, pyramid: bool = True,
+              threads: int | None = None, **detect) -> Extractor:
+    """An extractor ready for ``extractor.extract(image)`` (image: (H, W) uint8 or float32 in [0, 1]).
+
+    ``model``: a shipped name (``"lafe"``, ``"hafe-r2d2"``, ...), a checkpoint folder, an ``.onnx`` file
+    or a baseline (``"rootsift"``). ``max_features`` caps N = round(0.001 h w) (sec. III-D);
+    ``pyramid`` = multi-scale (4 levels per octave); other keyword arguments are
+    :class:`~astrofeat.eval.config.DetectConfig` fields (``detection_threshold=0.3``, ``border=8``).
+    """
+    from dataclasses import fields
+
+    known = {f.name for f in fields(DetectConfig)}
+    unknown = sorted(set(detect) - known)
+    if unknown:
+        raise ValueError(f"extractor: unknown detection settings {unknown}; known: {sorted(known)}")
+    cfg = DetectConfig(**{**detect, "max_features": max_features, "pyramid": pyramid})
+    return make_extractor(str(model) if not isinstance(model, Extractor) else model, cfg, threads)
+
+
+def match(f1: Features, f2: Features, ratio: float | None = None, mutual: bool = True) -> np.ndarray:
+    """Matches between two feature sets: (M, 2) int64, ``[i, j]`` = feature i of ``f1`` and j of ``f2``.
+
+    Mutual nearest neighbours on descriptor distance (L2, or Hamming for binary baselines), an
+    optional Lowe ratio test, and scale-restricted matching when both sets come from an image pyramid
+    (the evaluation protocol's matcher, :func:`astrofeat.eval.match.match_features`).
+    """
+    from astrofeat.eval.match import match_features
+
+    return match_features(f1, f2, MatchConfig(mutual=mutual, ratio=ratio))

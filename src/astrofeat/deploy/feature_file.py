@@ -1,0 +1,76 @@
+"""A feature file (:class:`astrofeat.eval.cache.FeatureFile`, hloc layout) that survives being killed.
+
+Each image's group is built under a hidden staging group (:data:`STAGING`), complete with every
+dataset, and only then linked under its real name with one HDF5 link move and flushed to disk, the
+HDF5 equivalent of write-to-temp-then-rename. A process killed while writing leaves at most a
+staged group, which the next open deletes; a group under an image's name is always complete, so a
+resumed run can trust "name in file" to mean "done". Image names may contain ``/`` (``sub/a.png``):
+they become nested groups, as in hloc, and ``f[name]`` reads them back.
+
+What HDF5 does not promise: if the process dies in the middle of HDF5's own metadata write (a
+window of microseconds per image) the file can be unreadable; reopening then fails with a message
+that says so and ``--overwrite`` starts again.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from astrofeat.eval.cache import FeatureFile
+from astrofeat.features import Features
+
+STAGING = ".staging"  # group names never start with '.' in hloc files (image paths do not either)
+
+
+class AtomicFeatureFile(FeatureFile):
+    """:class:`~astrofeat.eval.cache.FeatureFile` whose :meth:`write` is all-or-nothing per image."""
+
+    def __init__(self, path, config: dict, overwrite: bool = False):
+        super().__init__(path, config, overwrite)
+        if STAGING in self._h5:  # left over from a killed run: never linked, so never counted as done
+            del self._h5[STAGING]
+            self._h5.flush()
+
+    def __contains__(self, name: str) -> bool:
+        return not name.startswith(STAGING) and super().__contains__(name)
+
+    def names(self) -> list[str]:
+        """Every image name in the file, nested groups included (``sub/a.png``)."""
+        found: list[str] = []
+
+        def visit(name: str, obj) -> None:
+            import h5py
+
+            if isinstance(obj, h5py.Group) and "keypoints" in obj and not name.startswith(STAGING):
+                found.append(name)
+
+        self._h5.visititems(visit)
+        return found
+
+    def write(self, name: str, features: Features) -> None:
+        """Write the group of image ``name`` (keypoints (N, 2), descriptors (D, N), scores (N,),
+        scales (N,), image_size (2,) = width, height) and flush; replaces an existing one."""
+        if not name or name.startswith(STAGING) or name.startswith("/"):
+            raise ValueError(f"{self.path}: invalid image name {name!r}")
+        stage = self._h5.require_group(STAGING)
+        tmp = f"{len(stage)}"
+        if tmp in stage:
+            del stage[tmp]
+        g = stage.create_group(tmp)
+        g.create_dataset("keypoints", data=features.keypoints.astype(np.float32))
+        g.create_dataset("descriptors", data=features.descriptors.T.astype(np.float32))
+        g.create_dataset("scores", data=features.scores.astype(np.float32))
+        g.create_dataset("scales", data=features.scales.astype(np.float32))
+        g.create_dataset("image_size", data=np.array(features.image_size, np.int64))
+        for k, v in features.extra.items():
+            if isinstance(v, (str, int, float, bool)):
+                g.attrs[k] = v
+        self._h5.flush()  # the data is on disk before the name points at it
+        if name in self._h5:
+            del self._h5[name]
+        self._h5.move(f"{STAGING}/{tmp}", name)
+        self._h5.flush()
+
+    def close(self) -> None:
+        if self._h5 is not None and STAGING in self._h5 and len(self._h5[STAGING]) == 0:
+            del self._h5[STAGING]
+        super().close()
