@@ -61,6 +61,37 @@ def bench(size: int, pairs: int, workers: int, body: str, detail_faces: int) -> 
     }
 
 
+def breakdown(size: int, pairs: int, body: str, detail_faces: int) -> dict:
+    """CPU seconds per pair of each stage, one process (cProfile with process time)."""
+    import cProfile
+    import pstats
+
+    from astrofeat.world.job import RenderConfig, body_and_renderer, render_pair
+
+    cfg = RenderConfig(pairs=pairs + 1, size=size, seed=1, body=body, detail_faces=detail_faces)
+    body_and_renderer(cfg, 1)
+    out = Path(tempfile.mkdtemp(prefix="bench-render-profile-"))
+    try:
+        render_pair(cfg, 0, out)  # builds the Embree scene
+        prof = cProfile.Profile(time.process_time)
+        prof.enable()
+        for i in range(1, pairs + 1):
+            render_pair(cfg, i, out)
+        prof.disable()
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    stats = pstats.Stats(prof).stats
+    stages = {"total": ("job.py", "render_pair"), "render (2 frames)": ("render.py", "render"),
+              "exact flow": ("correspondence.py", "exact_flow"), "sensor": ("sensor.py", "expose"),
+              "eq. 15": ("preprocess.py", "stretch_to_uint8"), "npz files (zlib)": ("io.py", "atomic_save_npz"),
+              "png files": ("io.py", "write_png"), "scenario": ("scenario.py", "sample_pair")}
+    out_d = {}
+    for name, (file, func) in stages.items():
+        cum = sum(v[3] for k, v in stats.items() if k[0].endswith(file) and k[2] == func)
+        out_d[name] = round(cum / pairs, 3)
+    return out_d
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pairs-512", type=int, default=60)
@@ -72,18 +103,21 @@ def main() -> None:
 
     rows = [bench(512, args.pairs_512, args.workers, args.body, args.detail_faces),
             bench(1024, args.pairs_1024, args.workers, args.body, args.detail_faces)]
+    parts = breakdown(512, 8, args.body, args.detail_faces)
     meta = {"machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.python_version()}",
             "date": time.strftime("%Y-%m-%d %H:%M"), "command": "benchmarks/bench_render.py "
             f"--pairs-512 {args.pairs_512} --pairs-1024 {args.pairs_1024} --workers {args.workers}"}
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "render.json").write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")
+    (RESULTS / "render.json").write_text(json.dumps({"meta": meta, "results": rows, "cpu_s_per_pair_512": parts}, indent=2) + "\n")
     r512 = rows[0]
     lines = [
         "# Render throughput", "",
         f"`{meta['command']}` on {meta['machine']}, {meta['date']}.",
         "Each pair: two ray-cast renders (Hapke 2012, shadow rays, sensor noise), exact flow with ray",
         "visibility, two PNGs, two geometry npz (xyz, depth, shadow) and one flow npz, written atomically.",
-        "Wall time includes starting the worker pool and each worker loading the body.", "",
+        "Wall time includes starting the worker pool and each worker loading the body. On a shared",
+        "machine wall figures fall with the other load (see the load-average column); the 'if the cores",
+        "were free' column is workers x pairs / CPU seconds.", "",
         "| size | pairs | workers | faces | wall s | pairs/s | CPU s/pair | pairs/s if the cores were free | MB/pair | load avg start/end |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -93,7 +127,10 @@ def main() -> None:
                      f"{r['mb_per_pair']} | {r['load_avg_start']} / {r['load_avg_end']} |")
     lines += ["", f"1000 pairs of 512^2 at the measured rate: {1000 / r512['pairs_per_s'] / 60:.1f} min "
               f"(target < 10 min, >= 1.67 pairs/s); from CPU time on {args.workers} free cores: "
-              f"{1000 / r512['pairs_per_s_from_cpu'] / 60:.1f} min.", ""]
+              f"{1000 / r512['pairs_per_s_from_cpu'] / 60:.1f} min.", "",
+              "CPU seconds per 512^2 pair by stage (one process, 8 pairs, cProfile with process time):", "",
+              "| " + " | ".join(parts) + " |", "|" + "---|" * len(parts),
+              "| " + " | ".join(str(v) for v in parts.values()) + " |", ""]
     (RESULTS / "render.md").write_text("\n".join(lines))
     print("\n".join(lines))
 

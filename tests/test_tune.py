@@ -100,11 +100,18 @@ def wait_gone(root: Path, timeout: float = 20.0) -> list[int]:
     return left
 
 
+def stray_temp_files() -> set[str]:
+    """Temporary files trials and Ray Tune would leave in the system temp dir if not redirected."""
+    tmp = Path(tempfile.gettempdir())
+    return {str(p) for p in [*tmp.glob("astrofeat-trial-*"), *tmp.glob("_ray_lockfiles/*")]}
+
+
 @pytest.fixture
 def ray_root():
     """A short temp folder for Ray's files (Unix socket paths are limited); afterwards no process may
-    still use it, and it is removed."""
+    still use it, it is removed, and no temporary file was left in the system temp dir."""
     root = Path(tempfile.mkdtemp(prefix="aft-", dir="/tmp"))
+    before = stray_temp_files()
     try:
         yield root
     finally:
@@ -117,6 +124,7 @@ def ray_root():
         shutil.rmtree(root, ignore_errors=True)
         assert not left, f"Ray processes left running from {root}: {left}"
         assert not root.exists()
+        assert stray_temp_files() <= before, stray_temp_files() - before
 
 
 # ------------------------------------------------------------------ configs
@@ -355,6 +363,67 @@ def test_small_search_with_failures_writes_table_and_plots(tmp_path, ray_root):
     assert list(ray_root.iterdir()) == []
 
 
+def reported_steps(out: Path, trial_id: str) -> dict[int, tuple]:
+    rows = [json.loads(line) for line in (out / "ray" / trial_id / "result.json").read_text().splitlines()]
+    return {r["step"]: (r["score"], r["objective"], r["pid"]) for r in rows}
+
+
+TINY_TRAIN = """\
+# HAFE-R2D2, narrowed to 64 px crops of a tiny homography-pair set (a test, not a paper setting)
+name: tiny-r2d2
+model:
+  name: hafe-r2d2
+  config: {down: [8, 8, 8, 8, 8], up: [8, 8, 8], unet_out: 16, descriptor_dim: 16}
+loss:
+  name: r2d2
+  config: {n_rep: 8, r_neg: 6, kappa_warmup_steps: 2}
+data:
+  datasets: [tiny]
+  crop: 64
+  val_max: 2
+  workers: 0
+  augment: {min_edge: 72, max_edge: 112}
+train: {batch: 2, log_every: 1}
+runtime: {bf16: "off", progress: false}
+"""
+
+
+@pytest.mark.slow
+def test_small_search_trains_astrofeat_models(tmp_path, ray_root):
+    """The astrofeat_train runner: 9 trials train a narrow HAFE-R2D2 on tiny images for up to 6 steps,
+    validating M-Score every 2; relative dataset paths resolve where the search was started."""
+    from astrofeat.data.homography_pairs import value_noise, write_homography_pairs
+    from astrofeat.tune.search import run_search
+
+    rng = np.random.default_rng(0)
+    write_homography_pairs(tmp_path / "tiny", [value_noise(rng, 112, 112) for _ in range(6)], seed=0, val_pairs=2,
+                           name="tiny")
+    (tmp_path / "train.yaml").write_text(TINY_TRAIN)
+    space = [{"name": "alpha", "key": "loss.config.alpha", "type": "uni", "initial": [0.23, 0.27], "range": [0.1, 1.0]},
+             {"name": "kappa", "key": "loss.config.kappa", "type": "uni", "initial": [0.58, 0.62], "range": [0.5, 0.99]},
+             {"name": "n_rep", "key": "loss.config.n_rep", "type": "int", "initial": [7, 8], "range": [6, 10]},
+             {"name": "wd", "key": "train.weight_decay", "type": "log", "initial": [0.9e-6, 1.1e-6], "range": [1e-8, 1e-3]}]
+    path = synthetic_yaml(tmp_path / "search.yaml", 9, space, asha={"eta": 3, "r0": 2, "r_max": 6},
+                          trial={"runner": "astrofeat_train", "train_config": "train.yaml"},
+                          ray={"verbose": 0, "temp_dir": str(ray_root), "num_cpus": 2})
+    cwd = os.getcwd()
+    os.chdir(tmp_path)  # `datasets: [tiny]` is relative to here
+    try:
+        t0 = time.time()
+        trials = run_search(load_search_config(path), tmp_path / "out")
+        elapsed = time.time() - t0
+    finally:
+        os.chdir(cwd)
+    assert len(trials) == 9 and all(t["status"] == "TERMINATED" for t in trials), [t["error"] for t in trials]
+    assert all(t["last_step"] in (2, 6) for t in trials) and any(t["last_step"] == 6 for t in trials)
+    for t in trials:  # the score is the trial's best validation M-Score
+        rows = [json.loads(line) for line in (tmp_path / "out" / "ray" / t["dir"] / "result.json").read_text().splitlines()]
+        assert t["score"] == max(r["m_score"] for r in rows) and 0 <= t["score"] <= 1
+        assert {r["step"] for r in rows} <= {2, 4, 6}
+    assert (tmp_path / "out" / "report" / "table.md").is_file() and (tmp_path / "out" / "report" / "pd_1d.png").is_file()
+    print(f"astrofeat-train search: {elapsed:.1f} s")
+
+
 def _poll(predicate, timeout: float, what: str):
     deadline = time.time() + timeout
     while time.time() < deadline:
@@ -394,15 +463,15 @@ def test_killed_driver_resumes_without_rerunning_finished_trials(tmp_path, ray_r
     # the local Ray started by the killed driver shares its fate
     assert wait_gone(ray_root) == []
     finished = json.loads((out / "finished_trials.json").read_text())
-    before = {t: (out / "ray" / t / "result.json").read_text() for t in finished}
+    before = {t: reported_steps(out, t) for t in finished}
     n_starts = len(starts.read_text().splitlines())
     r = subprocess.run([str(ASTROFEAT), "tune", "--resume", "--out", str(out)], capture_output=True, text=True,
                        env=env, timeout=300)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     trials = read_trials(out)
     assert len(trials) == 6 and all(t["status"] == "TERMINATED" for t in trials)
-    for t in finished:  # kept as they were: no new results
-        assert (out / "ray" / t / "result.json").read_text() == before[t]
+    for t in finished:  # kept as they were (a finished trial may repeat its last report, never train)
+        assert reported_steps(out, t) == before[t]
     lines = [json.loads(line) for line in starts.read_text().splitlines()]
     by_id = {t["trial_id"]: t for t in trials}
     keys = {json.dumps(by_id[t]["params"], sort_keys=True) for t in finished}
@@ -414,7 +483,7 @@ def test_killed_driver_resumes_without_rerunning_finished_trials(tmp_path, ray_r
 
 
 @pytest.mark.slow
-def test_two_node_loopback_cluster_runs_trials_on_both_nodes(tmp_path):
+def test_two_node_loopback_cluster_runs_trials_on_both_nodes(tmp_path, monkeypatch):
     """`ray start --head` and `ray start --address` (127.0.0.1, one CPU and one tune_slot each, their
     own temp dirs and ports): four trials needing a tune_slot each run on both nodes."""
     from astrofeat.tune.search import run_search
@@ -424,6 +493,8 @@ def test_two_node_loopback_cluster_runs_trials_on_both_nodes(tmp_path):
     worker_dir = Path(tempfile.mkdtemp(prefix="afw-", dir="/tmp"))
     ports = free_ports(14)
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    before = stray_temp_files()
+    monkeypatch.setenv("RAY_TMPDIR", str(head_dir))  # the driver's Ray lock files
     common = ["--node-ip-address=127.0.0.1", "--num-cpus=1", '--resources={"tune_slot": 1}', "--disable-usage-stats"]
 
     def node_ports(p):
@@ -437,11 +508,13 @@ def test_two_node_loopback_cluster_runs_trials_on_both_nodes(tmp_path):
         subprocess.run([str(ray_bin), "start", "--head", f"--port={head_port}", "--include-dashboard=false",
                         f"--temp-dir={head_dir}", *common, *node_ports(ports[1:7]),
                         f"--min-worker-port={workers_h[0]}", f"--max-worker-port={workers_h[1]}"],
-                       check=True, capture_output=True, env=env, timeout=120)
+                       check=True, capture_output=True, env={**env, "RAY_TMPDIR": str(head_dir), "TMPDIR": str(head_dir)},
+                       timeout=120)
         subprocess.run([str(ray_bin), "start", f"--address=127.0.0.1:{head_port}", f"--temp-dir={worker_dir}",
                         *common, *node_ports(ports[7:13]),
                         f"--min-worker-port={workers_w[0]}", f"--max-worker-port={workers_w[1]}"],
-                       check=True, capture_output=True, env=env, timeout=120)
+                       check=True, capture_output=True,
+                       env={**env, "RAY_TMPDIR": str(worker_dir), "TMPDIR": str(worker_dir)}, timeout=120)
         path = synthetic_yaml(tmp_path / "s.yaml", 4, SMALL_SPACE, searcher={"n_initial": 4},
                               resources={"cpus_per_trial": 1, "custom": {"tune_slot": 1}},
                               trial={"runner": "synthetic", "synthetic": {"step_seconds": 0.1}},
@@ -465,6 +538,8 @@ def test_two_node_loopback_cluster_runs_trials_on_both_nodes(tmp_path):
         shutil.rmtree(head_dir, ignore_errors=True)
         shutil.rmtree(worker_dir, ignore_errors=True)
     assert left == [], f"Ray processes left running: {left}"
+    assert not head_dir.exists() and not worker_dir.exists()
+    assert stray_temp_files() <= before, stray_temp_files() - before
 
 
 def free_ports(n: int) -> list[int]:

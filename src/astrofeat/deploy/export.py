@@ -52,14 +52,14 @@ def write_metadata(path: str | Path, metadata: dict[str, str]) -> None:
     import onnx
 
     path = Path(path)
-    graph = onnx.load(str(path))
-    keep = [p for p in graph.metadata_props if not p.key.startswith(META_PREFIX)]
-    del graph.metadata_props[:]
-    graph.metadata_props.extend(keep)
+    proto = onnx.load(str(path))
+    keep = [p for p in proto.metadata_props if not p.key.startswith(META_PREFIX)]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(keep)
     for k, v in metadata.items():
-        graph.metadata_props.add(key=META_PREFIX + k, value=str(v))
+        proto.metadata_props.add(key=META_PREFIX + k, value=str(v))
     tmp = path.with_name(f".{path.name}.tmp")
-    onnx.save(graph, str(tmp))
+    onnx.save(proto, str(tmp))
     tmp.replace(path)
 
 

@@ -95,7 +95,7 @@ def extract_to_file(images: Sequence[ImageInput], extractor, out: str | Path, ov
 
             bar = tqdm(total=len(todo), desc=f"extract {extractor.name}", unit="img", file=sys.stderr,
                        dynamic_ncols=True)
-        say = bar.write if bar is not None else echo
+        say = (lambda m: bar.write(m, file=sys.stderr)) if bar is not None else echo
         try:
             for im in todo:
                 if stop.reason:

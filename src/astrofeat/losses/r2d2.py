@@ -289,38 +289,21 @@ class R2D2Loss(nn.Module):
         pos_sim = ring_sim[:, :n_pos].masked_fill(~inside[:, :n_pos], -2.0).max(dim=1).values  # centre is inside
         neg_sim, neg_valid = ring_sim[:, n_pos:], inside[:, n_pos:]
 
-        # queries pair by pair (they are sorted by pair), so the distractor exclusion disc only has to
-        # be checked against that pair's own distractors (sorted by pair too)
-        q_bounds = torch.searchsorted(s.q_b, torch.arange(bsz + 1, device=s.q_b.device)).tolist()
-        d_bounds = torch.searchsorted(s.d_b, torch.arange(bsz + 1, device=s.d_b.device)).tolist()
-        aps = []
-        for b in range(bsz):
-            sl = slice(q_bounds[b], q_bounds[b + 1])
-            if sl.start < sl.stop:
-                aps.append(self._pair_ap(q_des[sl], pos_sim[sl], neg_sim[sl], neg_valid[sl], s.q_xy2[sl], d_des,
-                                         s.d_xy[d_bounds[b]:d_bounds[b + 1]], d_bounds[b]))
-        ap = torch.cat(aps)
-        loss = -(ap * q_rel + kappa * (1.0 - q_rel)).mean()
-        return loss, float(ap.detach().mean()), float(q_rel.detach().mean()), n_q, n_d
-
-    def _pair_ap(self, q_des: Tensor, pos_sim: Tensor, neg_sim: Tensor, neg_valid: Tensor, q_xy2: Tensor,
-                 d_des: Tensor, own_d_xy: Tensor, own_start: int) -> Tensor:
-        """AP ``(Qc,)`` of the queries of one pair.
-
-        Args:
-            q_des: ``(Qc, D)`` unit query descriptors; pos_sim ``(Qc,)``; neg_sim, neg_valid ``(Qc, K)``.
-            q_xy2: ``(Qc, 2)`` true locations in image 2.
-            d_des: ``(N_d, D)`` unit distractor descriptors of the whole batch.
-            own_d_xy: ``(n, 2)`` positions of this pair's distractors, columns ``own_start ..`` of ``d_des``.
-        """
+        # AP of one positive per query from two cumulative bin counts of its negatives (APLoss)
         lower, share = self.ap.positive_bins(pos_sim)
         counts = self.ap.cumulative_counts(neg_sim, lower, neg_valid)
         counts = counts + self.ap.counts_from_product(q_des, d_des, lower, self.config.ap_chunk_elements)
-        n_own = own_d_xy.shape[0]
-        if n_own > 0:
-            # this pair's distractors inside the r_neg disc are not negatives: take them back out
-            d2 = ((own_d_xy[None, :, :] - q_xy2[:, None, :]) ** 2).sum(-1)
+        # a pair's own distractors inside the r_neg disc are not negatives: take them back out, pair by
+        # pair (queries and distractors are both sorted by pair)
+        q_bounds = torch.searchsorted(s.q_b, torch.arange(bsz + 1, device=s.q_b.device)).tolist()
+        d_bounds = torch.searchsorted(s.d_b, torch.arange(bsz + 1, device=s.d_b.device)).tolist()
+        near_counts = []
+        for b in range(bsz):
+            qs, ds = slice(q_bounds[b], q_bounds[b + 1]), slice(d_bounds[b], d_bounds[b + 1])
+            d2 = ((s.d_xy[ds][None, :, :] - s.q_xy2[qs][:, None, :]) ** 2).sum(-1)
             near = d2 < self.config.r_neg ** 2
-            own_sim = q_des @ d_des[own_start:own_start + n_own].T
-            counts = counts - self.ap.cumulative_counts(own_sim, lower, near)
-        return self.ap.ap_from_counts(share, counts)
+            near_counts.append(self.ap.cumulative_counts(q_des[qs] @ d_des[ds].T, lower[qs], near))
+        counts = counts - torch.cat(near_counts)
+        ap = self.ap.ap_from_counts(share, counts)
+        loss = -(ap * q_rel + kappa * (1.0 - q_rel)).mean()
+        return loss, float(ap.detach().mean()), float(q_rel.detach().mean()), n_q, n_d

@@ -85,7 +85,11 @@ def ray_session(rc: RaySection) -> Iterator[dict]:
         return
     quiet = {"logging_level": logging.WARNING, "log_to_driver": True}
     if rc.address:
-        ray.init(address=rc.address, **quiet)
+        try:
+            ray.init(address=rc.address, **quiet)
+        except ConnectionError as e:
+            raise ConnectionError(f"ray.address={rc.address}: no Ray cluster to join ({e}); start one with "
+                                  f"`ray start --head` (docs/tuning.md)") from None
         try:
             yield {"address": rc.address, "owned": True}
         finally:
@@ -98,6 +102,10 @@ def ray_session(rc: RaySection) -> Iterator[dict]:
         shutil.rmtree(tmp, ignore_errors=True)
         raise ConfigError(f"ray.temp_dir: {tmp} is too long for Ray's Unix sockets (at most {_MAX_TEMP_DIR} "
                           f"characters); choose a shorter folder such as /tmp")
+    # Ray's lock files and every temporary file of the trials (their working folders) go below `tmp`
+    # too: the Ray processes inherit this environment, and the folder is removed at the end
+    saved = {k: os.environ.get(k) for k in ("RAY_TMPDIR", "TMPDIR")}
+    os.environ.update(RAY_TMPDIR=tmp, TMPDIR=tmp)
     try:
         ray.init(include_dashboard=False, _temp_dir=tmp, num_cpus=rc.num_cpus or None,
                  num_gpus=rc.num_gpus if rc.num_gpus else None, **quiet)
@@ -105,7 +113,17 @@ def ray_session(rc: RaySection) -> Iterator[dict]:
     finally:
         if ray.is_initialized():
             ray.shutdown()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _quiet_optuna(record: logging.LogRecord) -> bool:
+    # GPSampler's note that the optional `greenlet` package would parallelise its L-BFGS-B: not actionable
+    return "greenlet" not in record.getMessage()
 
 
 def _trial_dirname(trial) -> str:
@@ -215,6 +233,8 @@ def run_search(cfg: SearchConfig | None, out: str | Path, resume: bool = False) 
     if cfg.ray.state_save_s > 0:
         os.environ["TUNE_GLOBAL_CHECKPOINT_S"] = str(cfg.ray.state_save_s)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    for h in logging.getLogger("optuna").handlers:
+        h.addFilter(_quiet_optuna)
 
     with ray_session(cfg.ray) as session:
         import ray

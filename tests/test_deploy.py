@@ -1,0 +1,361 @@
+"""Deployment: ONNX Runtime parity with torch, int8 export, `astrofeat extract` (resume after a kill,
+hloc layout), the Python API and the bench's measurement machinery."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+h5py = pytest.importorskip("h5py")
+ort = pytest.importorskip("onnxruntime")
+
+from astrofeat.deploy.export import export_model, write_metadata  # noqa: E402
+from astrofeat.deploy.feature_file import STAGING, AtomicFeatureFile  # noqa: E402
+from astrofeat.deploy.inputs import collect_images  # noqa: E402
+from astrofeat.deploy.onnx_runtime import META_PREFIX, OnnxExtractor  # noqa: E402
+from astrofeat.eval.config import DetectConfig  # noqa: E402
+from astrofeat.eval.detect import DenseExtractor, resize_image  # noqa: E402
+from astrofeat.features import Features  # noqa: E402
+from astrofeat.io import write_png  # noqa: E402
+from astrofeat.models import build, save_checkpoint  # noqa: E402
+
+torch.set_num_threads(2)
+SIZES = [(96, 128), (130, 150), (200, 184)]  # (H, W); 130 x 150 is not a multiple of 8 and gets resized
+SINGLE = DetectConfig(pyramid=False, detection_threshold=0.0, density=0.004)
+
+
+def _image(h: int, w: int, seed: int) -> np.ndarray:
+    """A smooth random texture (H, W) float32 in [0, 1] with blob-like structure."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 1.0)
+    return (img - img.min()) / (img.max() - img.min() + 1e-9)
+
+
+def assert_same_features(fa: Features, fb: Features, score_tol: float = 1e-6, atol: float = 1e-4) -> None:
+    """The same keypoints (exact positions and scales) with descriptors and scores within ``atol``.
+
+    Keypoints are compared as sets: scores that differ by float rounding (~1e-7) may swap the order
+    of near-equal candidates, and at the budget cut-off (within ``score_tol`` of the N-th score) a
+    near-tie may let a different candidate in; every other keypoint must be in both sets.
+    """
+    ia = {(*k, s): i for i, (k, s) in enumerate(zip(fa.keypoints.tolist(), fa.scales.tolist()))}
+    pairs = [(ia[(*k, s)], j) for j, (k, s) in enumerate(zip(fb.keypoints.tolist(), fb.scales.tolist()))
+             if (*k, s) in ia]
+    cut = max(fa.scores.min(), fb.scores.min()) + score_tol
+    common_a, common_b = {i for i, _ in pairs}, {j for _, j in pairs}
+    assert all(i in common_a for i in np.nonzero(fa.scores > cut)[0])
+    assert all(j in common_b for j in np.nonzero(fb.scores > cut)[0])
+    assert len(pairs) >= len(fa) - 2
+    i, j = np.array(pairs).T
+    np.testing.assert_allclose(fa.descriptors[i], fb.descriptors[j], atol=atol, rtol=0)
+    np.testing.assert_allclose(fa.scores[i], fb.scores[j], atol=atol, rtol=0)
+
+
+@pytest.fixture(scope="module")
+def lafe(tmp_path_factory: pytest.TempPathFactory):
+    """A random LAFE (non-trivial BatchNorm statistics, scores spread over [0, 1]) as a checkpoint and
+    its fp32 ONNX export (TorchScript exporter: seconds, where torch.export takes minutes on 2 cores;
+    tests/test_onnx_models.py covers the torch.export graphs)."""
+    root = tmp_path_factory.mktemp("deploy")
+    torch.manual_seed(0)
+    model = build("lafe").eval()
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.1, 0.1)
+            m.running_var.uniform_(0.5, 1.5)
+    with torch.no_grad():  # spread the detection scores so that NMS ranking has no near-ties
+        model.detector.weight.mul_(30.0)
+    ckpt = save_checkpoint(model, root / "lafe_ckpt", {"notes": "random, for tests"})
+    onnx_path = root / "lafe.onnx"
+    res = export_model(ckpt, onnx_path, exporter="torchscript")
+    assert res.precision == "fp32" and res.metadata["stride"] == "8"
+    return {"root": root, "model": model, "ckpt": ckpt, "onnx": onnx_path}
+
+
+@pytest.mark.parametrize("h, w", SIZES)
+def test_onnx_runtime_matches_torch(lafe, h: int, w: int) -> None:
+    img = _image(h, w, seed=h)
+    tex = DenseExtractor(lafe["model"], SINGLE)
+    oex = OnnxExtractor(lafe["onnx"], SINGLE, threads=1)
+    assert (oex.stride, oex.size_multiple) == (tex.stride, tex.size_multiple) == (8, 8)
+    lv = tex.levels(w, h)[0]
+    assert (lv.width % 8, lv.height % 8) == (0, 0)
+    x = resize_image(img, lv.width, lv.height)
+    a, b = tex.dense_maps(x), oex.dense_maps(x)
+    assert b["des"].shape == (128, lv.height // 8, lv.width // 8) and b["det"].shape == (lv.height, lv.width)
+    for k in ("des", "det", "qlt"):  # the torch path keeps a leading channel axis on det / qlt
+        assert float(np.abs(a[k].reshape(b[k].shape) - b[k]).max()) < 1e-4, k
+    fa, fb = tex.extract(img), oex.extract(img)
+    assert len(fa) == len(fb) > 10 and fa.image_size == fb.image_size == (w, h)
+    assert_same_features(fa, fb)
+
+
+def test_onnx_runtime_matches_torch_on_a_pyramid(lafe) -> None:
+    cfg = DetectConfig(pyramid=True, min_size=64, detection_threshold=0.0)
+    img = _image(160, 192, seed=3)
+    fa = DenseExtractor(lafe["model"], cfg).extract(img)
+    fb = OnnxExtractor(lafe["onnx"], cfg).extract(img)
+    assert fb.extra["levels"] > 2 and len(np.unique(fb.scales)) > 1 and len(fa) == len(fb)
+    assert_same_features(fa, fb)
+
+
+def test_onnx_extractor_metadata_config_and_stride_probe(lafe, tmp_path: Path) -> None:
+    import onnx
+
+    ex = OnnxExtractor(lafe["onnx"], SINGLE)
+    cfg = ex.config()
+    assert cfg["precision"] == "fp32" and cfg["architecture"] == "lafe" and len(cfg["onnx_sha256"]) == 64
+    assert cfg["detect"]["pyramid"] is False
+    # a file without astrofeat metadata: the stride is measured by running the graph once
+    bare = tmp_path / "bare.onnx"
+    proto = onnx.load(str(lafe["onnx"]))
+    del proto.metadata_props[:]
+    onnx.save(proto, str(bare))
+    plain = OnnxExtractor(bare)
+    assert plain.metadata == {} and plain.stride == 8 and plain.precision == "fp32"
+    write_metadata(bare, {"stride": "8"})
+    assert OnnxExtractor(bare).metadata == {"stride": "8"}
+    assert any(p.key == META_PREFIX + "stride" for p in onnx.load(str(bare)).metadata_props)
+
+
+def test_evaluate_resolves_onnx_files(lafe, tmp_path: Path) -> None:
+    from astrofeat.eval.methods import resolve_method
+
+    ex = resolve_method(str(lafe["onnx"]), DetectConfig(pyramid=False))
+    assert isinstance(ex, OnnxExtractor) and ex.name == "lafe"
+    with pytest.raises(ValueError, match="not found"):
+        resolve_method(str(tmp_path / "missing.onnx"))
+
+
+def test_onnx_extractor_rejects_bad_files(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a graph")
+    with pytest.raises(ValueError, match="bad.onnx"):
+        OnnxExtractor(bad)
+    with pytest.raises(FileNotFoundError, match="nothing.onnx"):
+        OnnxExtractor(tmp_path / "nothing.onnx")
+
+
+def test_int8_export_is_calibrated_and_close_to_fp32(lafe, tmp_path: Path) -> None:
+    import onnx
+
+    cal = tmp_path / "cal"
+    for i in range(4):
+        write_png(cal / f"c{i}.png", np.rint(_image(96, 96, seed=10 + i) * 255).astype(np.uint8))
+    (cal / "broken.png").write_bytes(b"\x89PNG broken")
+    out = tmp_path / "lafe-int8.onnx"
+    res = export_model(lafe["ckpt"], out, int8=True, calibration=cal, calibration_images=8, calibration_size=96,
+                       exporter="torchscript")
+    assert res.precision == "int8" and res.quantization["calibration_images"] == 4
+    assert len(res.quantization["calibration_skipped"]) == 1
+    ops = {n.op_type for n in onnx.load(str(out)).graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    assert res.quantization["int8_bytes"] < 0.5 * res.quantization["fp32_bytes"]
+    ex = OnnxExtractor(out, SINGLE)
+    assert ex.precision == "int8" and ex.config()["precision"] == "int8"
+    assert res.fidelity["des_cosine"] > 0.95 and res.fidelity["det_max_abs"] < 0.05
+    f = ex.extract(_image(96, 128, seed=1))
+    assert len(f) > 0 and np.allclose(np.linalg.norm(f.descriptors, axis=1), 1, atol=1e-4)
+    with pytest.raises(ValueError, match="--calibration"):
+        export_model(lafe["ckpt"], tmp_path / "x.onnx", int8=True)
+    with pytest.raises(ValueError, match=r"\.onnx"):
+        export_model(lafe["ckpt"], tmp_path / "x.bin")
+
+
+def test_python_api_extracts_and_matches(lafe) -> None:
+    import astrofeat
+
+    img = _image(128, 160, seed=7)
+    for model in (lafe["ckpt"], str(lafe["onnx"])):
+        ex = astrofeat.extractor(model, pyramid=False, detection_threshold=0.0)
+        f = ex.extract((img * 255).astype(np.uint8))
+        assert len(f) == round(0.001 * 128 * 160) and f.descriptors.shape == (len(f), 128)
+    assert isinstance(astrofeat.extractor(str(lafe["onnx"]), threads=1), OnnxExtractor)
+    with pytest.raises(ValueError, match="unknown detection settings"):
+        astrofeat.extractor(lafe["ckpt"], detection_treshold=0.1)
+    # matching: a permuted, slightly perturbed copy is matched back one to one
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(50, 128)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    perm = rng.permutation(50)
+    f1 = Features(rng.random((50, 2)) * 100, np.ones(50), np.ones(50), d, (100, 100))
+    f2 = Features(f1.keypoints[perm], np.ones(50), np.ones(50), d[perm] + 0.01 * rng.normal(size=(50, 128)),
+                  (100, 100))
+    m = astrofeat.match(f1, f2)
+    assert m.shape == (50, 2) and np.array_equal(perm[m[:, 1]], m[:, 0])
+    assert len(astrofeat.match(f1, f2, ratio=0.01)) == 0
+
+
+def test_collect_images_names_relative_to_each_root(tmp_path: Path) -> None:
+    img = np.zeros((8, 8), np.uint8)
+    for rel in ("a/x.png", "a/sub/y.png", "a/.hidden/z.png", "b/w.jpg", "b/notes.txt"):
+        p = tmp_path / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        write_png(p, img) if rel.endswith(".png") else p.write_bytes(b"x")
+    names = [i.name for i in collect_images([tmp_path / "a"])]
+    assert names == ["sub/y.png", "x.png"]
+    listing = tmp_path / "list.txt"
+    listing.write_text("# two images\na/x.png\n\na/sub/y.png\n")
+    assert [i.name for i in collect_images([listing])] == ["a/x.png", "a/sub/y.png"]
+    assert [i.name for i in collect_images([str(tmp_path / "a" / "**" / "*.png")])] == ["sub/y.png", "x.png"]
+    assert [i.name for i in collect_images([tmp_path / "a"], root=tmp_path)] == ["a/sub/y.png", "a/x.png"]
+    write_png(tmp_path / "c" / "x.png", img)
+    with pytest.raises(ValueError, match="get the name 'x.png'"):
+        collect_images([tmp_path / "a", tmp_path / "c"])
+    with pytest.raises(ValueError, match="no such file"):
+        collect_images([tmp_path / "missing"])
+    with pytest.raises(ValueError, match="no image files"):
+        collect_images([str(tmp_path / "b" / "*.txt")])
+
+
+def test_atomic_feature_file_discards_a_staged_group(tmp_path: Path) -> None:
+    path = tmp_path / "f.h5"
+    f = Features(np.ones((3, 2)), np.ones(3), np.ones(3), np.eye(3, 4), (40, 30))
+    with AtomicFeatureFile(path, {"x": 1}) as ff:
+        ff.write("sub/a.png", f)
+        assert "sub/a.png" in ff and ff.names() == ["sub/a.png"]
+    with h5py.File(path, "a") as h:  # what a kill during a write leaves behind
+        h.create_group(f"{STAGING}/0").create_dataset("keypoints", data=np.zeros((1, 2)))
+    with AtomicFeatureFile(path, {"x": 1}) as ff:
+        assert ff.names() == ["sub/a.png"] and STAGING not in ff._h5
+        got = ff.read("sub/a.png")
+    np.testing.assert_array_equal(got.descriptors, f.descriptors)
+    with h5py.File(path, "r") as h:
+        assert h["sub/a.png/descriptors"].shape == (4, 3) and list(h["sub/a.png/image_size"]) == [40, 30]
+        assert list(h.keys()) == ["sub"]
+
+
+def _make_folder(root: Path, n: int) -> None:
+    for i in range(n):
+        write_png(root / f"part{i % 3}" / f"img_{i:03d}.png", np.rint(_image(64, 64, seed=i) * 255).astype(np.uint8))
+    (root / "part0" / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
+
+
+def _extract_cmd(onnx_path: Path, folder: Path, out: Path) -> list[str]:
+    return [sys.executable, "-c", "from astrofeat.cli import main; main()", "extract", str(folder), "--model",
+            str(onnx_path), "--out", str(out), "--single-scale", "--threshold", "0", "--top-k", "16",
+            "--threads", "1"]
+
+
+def _check_hloc(path: Path, names: set[str]) -> None:
+    with h5py.File(path, "r") as h:
+        found = set()
+        h.visititems(lambda n, o: found.add(n) if isinstance(o, h5py.Group) and "keypoints" in o else None)
+        assert found == names
+        for n in names:
+            g = h[n]
+            assert set(g.keys()) == {"keypoints", "descriptors", "scores", "scales", "image_size"}
+            k = g["keypoints"].shape[0]
+            assert g["keypoints"].shape == (k, 2) and g["descriptors"].shape == (128, k) and k == 16
+            assert g["scores"].shape == (k,) and g["scales"].shape == (k,) and list(g["image_size"]) == [64, 64]
+            assert g["keypoints"].dtype == np.float32
+
+
+def test_extract_resumes_after_a_kill(lafe, tmp_path: Path) -> None:
+    folder, out = tmp_path / "images", tmp_path / "features.h5"
+    _make_folder(folder, 200)
+    names = {f"part{i % 3}/img_{i:03d}.png" for i in range(200)}
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(_extract_cmd(lafe["onnx"], folder, out), stderr=subprocess.PIPE, env=env)
+    buf, done_seen = b"", 0
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:  # tqdm prints "...| 37/201 [..." on stderr
+        buf += os.read(proc.stderr.fileno(), 4096)
+        done_seen = max((int(c) for c in re.findall(rb"(\d+)/201 ", buf)), default=0)
+        if done_seen >= 40:
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait(30)
+    proc.stderr.close()
+    assert proc.returncode == -signal.SIGKILL, "the extraction finished before it could be killed"
+    with h5py.File(out, "r") as h:  # readable, and every named group is complete
+        partial = set()
+        h.visititems(lambda n, o: partial.add(n) if isinstance(o, h5py.Group) and "image_size" in o else None)
+    partial.discard(STAGING)
+    assert 40 <= len(partial) < 200 and partial <= names
+    _check_hloc(out, partial)
+    run = subprocess.run([*_extract_cmd(lafe["onnx"], folder, out), "--no-progress"], capture_output=True,
+                         text=True, env=env, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert f"({200 - len(partial)} extracted now" in run.stdout and f"{len(partial)} already there" in run.stdout
+    assert "1 image(s) could not be read" in run.stdout and "part0/corrupt.png" in run.stdout
+    _check_hloc(out, names)
+    again = subprocess.run([*_extract_cmd(lafe["onnx"], folder, out), "--no-progress"], capture_output=True,
+                           text=True, env=env, timeout=120)
+    assert "(0 extracted now" in again.stdout and "200 already there" in again.stdout
+
+
+def test_extract_stops_cleanly_on_sigterm_and_limit(lafe, tmp_path: Path) -> None:
+    from astrofeat.deploy.extract import extract_to_file
+    from astrofeat.deploy.inputs import collect_images as collect
+
+    folder = tmp_path / "images"
+    _make_folder(folder, 12)
+    images = collect([folder])
+    ex = OnnxExtractor(lafe["onnx"], SINGLE, threads=1)
+    s = extract_to_file(images, ex, tmp_path / "f.h5", progress=False, limit=5, echo=lambda m: None)
+    assert (s.extracted, s.stopped, s.complete) == (5, "limit", False)
+
+    class Interrupting:  # delivers SIGTERM to this process during the third image
+        name, calls = "x", 0
+
+        def config(self):
+            return ex.config()
+
+        def extract(self, image):
+            self.calls += 1
+            if self.calls == 3:
+                os.kill(os.getpid(), signal.SIGTERM)
+            return ex.extract(image)
+
+    s = extract_to_file(images, Interrupting(), tmp_path / "f.h5", progress=False, echo=lambda m: None)
+    assert s.stopped == "signal SIGTERM" and s.extracted == 3 and s.already_done == 5
+    s = extract_to_file(images, ex, tmp_path / "f.h5", progress=False, echo=lambda m: None)
+    assert s.complete and s.extracted == 12 - 8 and list(s.failed) == ["part0/corrupt.png"]
+    with pytest.raises(ValueError, match="another configuration"):
+        extract_to_file(images, OnnxExtractor(lafe["onnx"], DetectConfig()), tmp_path / "f.h5", progress=False)
+
+
+def test_bench_measures_each_method_in_its_own_process(lafe, tmp_path: Path) -> None:
+    from astrofeat.deploy.bench import STAGES, BenchConfig, run_bench
+
+    cfg = BenchConfig(size=64, threads=("1",), methods=(str(lafe["onnx"]), "rootsift"), count=4, source_size=96,
+                      repeats=1, time_limit_s=5.0)
+    res = run_bench(cfg, tmp_path / "bench", echo=lambda m: None)
+    rows = {r["method"]: r for r in res.rows}
+    assert set(rows) == {"lafe (onnx)", "RootSIFT"}
+    for r in rows.values():
+        assert r["images_timed"] == 3 and r["threads"] == 1 and 20 < r["peak_rss_mb"] < 4000
+        assert abs(sum(r["stages_pct"].values()) - 100) < 1e-6 and all(r["stages_s"][s] >= 0 for s in STAGES)
+        assert r["features"] == r["budget"] == 4
+    assert not rows["lafe (onnx)"]["torch_imported"]  # the ONNX Runtime process never loads torch
+    doc = json.loads((tmp_path / "bench" / "bench.json").read_text())
+    assert len(doc["rows"]) == 2 and "| lafe (onnx) | 1 |" in (tmp_path / "bench" / "bench.md").read_text()
+
+
+def test_bench_acceptance_checks() -> None:
+    from astrofeat.deploy.bench import acceptance_checks
+
+    def row(family, kind, total, rss=150.0, precision="fp32"):
+        return {"family": family, "kind": kind, "precision": precision, "threads": 1, "total_s": total,
+                "budget": 262, "method": f"{family} {kind}", "peak_rss_mb": rss}
+
+    rows = [row("lafe", "onnx", 0.05), row("lafe", "torch", 0.08, rss=420.0), row("hafe-r2d2", "torch", 2.0),
+            row("rootsift", "baseline", 0.06)]
+    checks = {c["check"].split(" (")[0]: c["passed"] for c in acceptance_checks(rows)}
+    assert checks["LAFE ONNX fp32"] is True
+    assert checks["LAFE at least 20x faster than HAFE-R2D2"] is True  # torch vs torch: 25x
+    assert checks["LAFE ONNX at least 20x faster than HAFE-R2D2 torch"] is True
+    mem = [c for c in acceptance_checks(rows) if "memory" in c["check"]]
+    assert [c["passed"] for c in mem] == [True, False]
