@@ -13,6 +13,7 @@ paper size impractical on a laptop-class CPU; the table says which size each row
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import sys
@@ -53,16 +54,17 @@ def time_model(model: str, data: Path, teacher: str, batch: int, crop: int, bf16
     data_s = time.perf_counter() - t0
     batches += [next(loader) for _ in range(steps)]
     trainer.model.train()
-    times = []
+    times, cpu = [], []
     for i, b in enumerate(batches):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         terms = trainer.train_step(b)
         trainer.step += 1
         if i > 0:  # the first step warms up oneDNN kernels and allocators
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
         if not np.isfinite(terms["loss"]):
             raise RuntimeError(f"{model}: non-finite loss {terms['loss']}")
-    return {"step_s": statistics.median(times), "min_s": min(times), "data_s": data_s,
+    return {"step_s": statistics.median(times), "min_s": min(times), "cpu_s": statistics.median(cpu), "data_s": data_s,
             "params": sum(p.numel() for p in trainer.model.parameters())}
 
 
@@ -96,26 +98,32 @@ def main(argv: list[str] | None = None) -> int:
                                tmp / f"run-{model}-{int(bf16)}")
                 r["bf16" if bf16 else "fp32"] = t
                 print(f"{model:10s} {'bf16' if bf16 else 'fp32'} {batch} x {crop}^2: {t['step_s']:.2f} s/step "
-                      f"(min {t['min_s']:.2f}), data {t['data_s']:.2f} s/batch", flush=True)
+                      f"(min {t['min_s']:.2f}, CPU {t['cpu_s']:.2f} s), data {t['data_s']:.2f} s/batch, "
+                      f"load average {os.getloadavg()[0]:.1f}", flush=True)
             rows.append(r)
     lines = [
         "# Training step time (CPU)", "",
         f"Command: `.venv/bin/python benchmarks/bench_train.py {' '.join(argv if argv is not None else sys.argv[1:])}`",
         f"Machine: {hardware_description(torch.device('cpu'))}; bf16 matrix units: "
         f"{'yes' if cpu_has_bf16_matmul() else 'no'}; torch {torch.__version__}; Python {platform.python_version()}; "
-        f"channels_last {'on' if channels_last else 'off'}.",
+        f"channels_last {'on' if channels_last else 'off'}; load average at the end {os.getloadavg()[0]:.1f} "
+        f"(the machine's other processes compete for its {os.cpu_count()} cores: wall times above the CPU "
+        "time divided by the threads mean the step waited for a core).",
         "",
         "One step = forward of both images (HAFE) or teacher + student forward (LAFE), loss, backward, Adam step; "
         f"median of {args.steps} steps after one warm-up step. Data = building one batch in the training "
-        "process (read PNG + flow, sec. III-C augmentation); with `data.workers` >= 1 it overlaps the step.",
+        "process (read PNG + flow, sec. III-C augmentation); with `data.workers` >= 1 it overlaps the step. "
+        "CPU s = process CPU time of the step (all threads).",
         "",
-        "| model | loss | batch x crop | params | fp32 s/step | bf16 s/step | bf16 speed-up | data s/batch |",
-        "|---|---|---|---|---|---|---|---|",
+        "| model | loss | batch x crop | params | fp32 s/step | bf16 s/step | bf16 speed-up | fp32 CPU s | bf16 CPU s "
+        "| data s/batch |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         f, b = r["fp32"], r["bf16"]
         lines.append(f"| {r['model']} | {r['loss']} | {r['batch']} x {r['crop']}² | {f['params'] / 1e6:.2f} M | "
-                     f"{f['step_s']:.2f} | {b['step_s']:.2f} | {f['step_s'] / b['step_s']:.2f}x | {f['data_s']:.2f} |")
+                     f"{f['step_s']:.2f} | {b['step_s']:.2f} | {f['step_s'] / b['step_s']:.2f}x | {f['cpu_s']:.2f} | "
+                     f"{b['cpu_s']:.2f} | {f['data_s']:.2f} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out != "-":

@@ -361,3 +361,35 @@ def test_bench_acceptance_checks() -> None:
     assert checks["LAFE ONNX at least 20x faster than HAFE-R2D2 torch"] is True
     mem = [c for c in acceptance_checks(rows) if "memory" in c["check"]]
     assert [c["passed"] for c in mem] == [True, False]
+
+
+@pytest.mark.slow
+def test_cli_export_with_torch_export_fp32_and_int8(tmp_path: Path) -> None:
+    """`astrofeat export` through torch.export (minutes on 2 cores): parity at three sizes, then int8."""
+    from typer.testing import CliRunner
+
+    from astrofeat.cli import app
+
+    torch.manual_seed(1)
+    model = build("lafe").eval()
+    ckpt = save_checkpoint(model, tmp_path / "ckpt")
+    runner = CliRunner()
+    res = runner.invoke(app, ["export", str(ckpt), "--out", str(tmp_path / "lafe.onnx")])
+    assert res.exit_code == 0, res.output
+    assert "dynamo exporter" in res.output and "stride 8" in res.output
+    ex = OnnxExtractor(tmp_path / "lafe.onnx", SINGLE)
+    tex = DenseExtractor(model, SINGLE)
+    for h, w in SIZES:
+        lv = tex.levels(w, h)[0]
+        x = resize_image(_image(h, w, seed=w), lv.width, lv.height)
+        a, b = tex.dense_maps(x), ex.dense_maps(x)
+        for k in ("des", "det", "qlt"):
+            assert float(np.abs(a[k].reshape(b[k].shape) - b[k]).max()) < 1e-4, (k, h, w)
+    cal = tmp_path / "cal"
+    for i in range(4):
+        write_png(cal / f"c{i}.png", np.rint(_image(128, 128, seed=i) * 255).astype(np.uint8))
+    res = runner.invoke(app, ["export", str(ckpt), "--out", str(tmp_path / "lafe-int8.onnx"), "--int8",
+                              "--calibration", str(cal), "--calibration-size", "128"])
+    assert res.exit_code == 0, res.output
+    assert "int8: calibrated on 4 images" in res.output
+    assert OnnxExtractor(tmp_path / "lafe-int8.onnx").precision == "int8"

@@ -488,36 +488,17 @@ def test_two_node_loopback_cluster_runs_trials_on_both_nodes(tmp_path, monkeypat
     own temp dirs and ports): four trials needing a tune_slot each run on both nodes."""
     from astrofeat.tune.search import run_search
 
-    ray_bin = Path(sys.executable).parent / "ray"
     head_dir = Path(tempfile.mkdtemp(prefix="afh-", dir="/tmp"))
     worker_dir = Path(tempfile.mkdtemp(prefix="afw-", dir="/tmp"))
-    ports = free_ports(14)
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     before = stray_temp_files()
     monkeypatch.setenv("RAY_TMPDIR", str(head_dir))  # the driver's Ray lock files
-    common = ["--node-ip-address=127.0.0.1", "--num-cpus=1", '--resources={"tune_slot": 1}', "--disable-usage-stats"]
-
-    def node_ports(p):
-        return [f"--node-manager-port={p[0]}", f"--object-manager-port={p[1]}", f"--metrics-export-port={p[2]}",
-                f"--runtime-env-agent-port={p[3]}", f"--dashboard-agent-grpc-port={p[4]}",
-                f"--dashboard-agent-listen-port={p[5]}"]
-
-    head_port = ports[0]
     try:
-        workers_h, workers_w = worker_range(), worker_range()
-        subprocess.run([str(ray_bin), "start", "--head", f"--port={head_port}", "--include-dashboard=false",
-                        f"--temp-dir={head_dir}", *common, *node_ports(ports[1:7]),
-                        f"--min-worker-port={workers_h[0]}", f"--max-worker-port={workers_h[1]}"],
-                       check=True, capture_output=True, env={**env, "RAY_TMPDIR": str(head_dir), "TMPDIR": str(head_dir)},
-                       timeout=120)
-        subprocess.run([str(ray_bin), "start", f"--address=127.0.0.1:{head_port}", f"--temp-dir={worker_dir}",
-                        *common, *node_ports(ports[7:13]),
-                        f"--min-worker-port={workers_w[0]}", f"--max-worker-port={workers_w[1]}"],
-                       check=True, capture_output=True,
-                       env={**env, "RAY_TMPDIR": str(worker_dir), "TMPDIR": str(worker_dir)}, timeout=120)
+        head_port = start_loopback_cluster(head_dir, worker_dir)
+        # no ASHA decision (r0 = r_max) and 3 s per trial: the first two trials must overlap
         path = synthetic_yaml(tmp_path / "s.yaml", 4, SMALL_SPACE, searcher={"n_initial": 4},
+                              asha={"eta": 3, "r0": 6, "r_max": 6},
                               resources={"cpus_per_trial": 1, "custom": {"tune_slot": 1}},
-                              trial={"runner": "synthetic", "synthetic": {"step_seconds": 0.1}},
+                              trial={"runner": "synthetic", "synthetic": {"step_seconds": 0.5}},
                               ray={"verbose": 0, "address": f"127.0.0.1:{head_port}"}, report={"enabled": False})
         out = tmp_path / "out"
         trials = run_search(load_search_config(path), out)
@@ -531,7 +512,7 @@ def test_two_node_loopback_cluster_runs_trials_on_both_nodes(tmp_path, monkeypat
 
         if ray.is_initialized():
             ray.shutdown()
-        # stop exactly the processes of these two nodes (found by their temp dirs), raylets first
+        # stop exactly the processes of these two nodes (found by their temp dirs), the worker node first
         for d in (worker_dir, head_dir):
             stop_processes(ray_processes(d))
         left = ray_processes(head_dir) + ray_processes(worker_dir)
@@ -540,6 +521,37 @@ def test_two_node_loopback_cluster_runs_trials_on_both_nodes(tmp_path, monkeypat
     assert left == [], f"Ray processes left running: {left}"
     assert not head_dir.exists() and not worker_dir.exists()
     assert stray_temp_files() <= before, stray_temp_files() - before
+
+
+def start_loopback_cluster(head_dir: Path, worker_dir: Path, tries: int = 3) -> int:
+    """`ray start` a head and one worker node on 127.0.0.1, each with one CPU, one ``tune_slot`` and
+    its own temp dir and ports (retried with new ports if one was taken meanwhile); returns the head port."""
+    ray_bin = Path(sys.executable).parent / "ray"
+    common = ["--node-ip-address=127.0.0.1", "--num-cpus=1", '--resources={"tune_slot": 1}', "--disable-usage-stats"]
+    names = ("node-manager", "object-manager", "metrics-export", "runtime-env-agent", "dashboard-agent-grpc",
+             "dashboard-agent-listen")
+    error = ""
+    for _ in range(tries):
+        ports = free_ports(1 + 2 * len(names))
+        head_port = ports[0]
+        nodes = [(head_dir, ["--head", f"--port={head_port}", "--include-dashboard=false"], ports[1:7]),
+                 (worker_dir, [f"--address=127.0.0.1:{head_port}"], ports[7:13])]
+        ok = True
+        for d, args, p in nodes:
+            lo, hi = worker_range()
+            env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_TMPDIR": str(d), "TMPDIR": str(d)}
+            r = subprocess.run([str(ray_bin), "start", *args, f"--temp-dir={d}", *common,
+                                *[f"--{n}-port={q}" for n, q in zip(names, p)],
+                                f"--min-worker-port={lo}", f"--max-worker-port={hi}"],
+                               capture_output=True, text=True, env=env, timeout=120)
+            if r.returncode != 0:
+                ok, error = False, r.stdout[-2000:] + r.stderr[-2000:]
+                break
+        if ok:
+            return head_port
+        for d in (worker_dir, head_dir):
+            stop_processes(ray_processes(d))
+    raise AssertionError(f"could not start a loopback Ray cluster: {error}")
 
 
 def free_ports(n: int) -> list[int]:

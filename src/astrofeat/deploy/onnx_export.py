@@ -8,6 +8,7 @@ exporter with ``dynamic_axes`` is the fallback. The exporter used is returned an
 """
 from __future__ import annotations
 
+import copy
 import logging
 from pathlib import Path
 
@@ -32,43 +33,45 @@ class _TupleOutput(nn.Module):
         return out["des"], out["det"], out["qlt"]
 
 
+EXPORTERS = ("auto", "dynamo", "torchscript")
+
+
 def export_onnx(model: nn.Module, path: str | Path, opset: int = 18, example_size: tuple[int, int] = (64, 64),
-                max_size: int = 8192, allow_fallback: bool = True, exporter: str = "dynamo") -> str:
+                max_size: int = 8192, exporter: str = "auto") -> str:
     """Export ``model`` (a :class:`~astrofeat.models.base.DenseFeatureNet`) to ONNX at ``path``.
 
     ``example_size``: (H, W) of the batch-2 example traced, multiples of 16 (any valid size would do);
-    ``max_size``: the largest H or W the graph accepts. Returns ``"dynamo"`` or ``"torchscript"``, the
-    exporter that produced the file. The model is exported in eval mode, on CPU, in float32.
-    ``exporter="torchscript"`` skips torch.export (seconds instead of minutes on a slow CPU; same outputs).
+    ``max_size``: the largest H or W the graph accepts (the smallest is the model's ``min_size``).
+    ``exporter``: ``"auto"`` (torch.export, the TorchScript exporter if that fails), ``"dynamo"`` or
+    ``"torchscript"``. Returns the exporter that produced the file. A copy of the model is exported,
+    in eval mode, on CPU, in float32; ``model`` itself is left as it was.
     """
     import onnx
 
+    if exporter not in EXPORTERS:
+        raise ValueError(f"export_onnx: exporter must be one of {EXPORTERS}, got {exporter!r}")
     path = Path(path)
     h, w = example_size
     if h % 16 or w % 16:
         raise ValueError(f"export_onnx: example_size must be multiples of 16, got {example_size}")
-    if exporter not in ("dynamo", "torchscript"):
-        raise ValueError(f"export_onnx: exporter must be 'dynamo' or 'torchscript', got {exporter!r}")
+    min_size = int(getattr(model, "min_size", 8))
+    if min(h, w) < min_size:
+        raise ValueError(f"export_onnx: example_size {example_size} is below the model's min_size {min_size}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    was_training = model.training
-    wrapped = _TupleOutput(model.eval()).eval().to("cpu", torch.float32)
+    wrapped = _TupleOutput(copy.deepcopy(model)).eval().to("cpu", torch.float32)
     example = (torch.rand(2, 1, h, w),)
-    used = exporter
-    try:
-        if exporter == "torchscript":
-            _export_torchscript(wrapped, example, path, opset)
-        else:
-            try:
-                _export_dynamo(wrapped, example, path, opset, max_size)
-            except Exception as e:  # noqa: BLE001 - any exporter failure sends us to the fallback
-                if not allow_fallback:
-                    raise
-                log.warning("torch.export-based ONNX export failed (%s: %s); using the TorchScript exporter",
-                            type(e).__name__, str(e).splitlines()[0] if str(e) else "")
-                used = "torchscript"
-                _export_torchscript(wrapped, example, path, opset)
-    finally:
-        model.train(was_training)
+    used = "torchscript" if exporter == "torchscript" else "dynamo"
+    if used == "dynamo":
+        try:
+            _export_dynamo(wrapped, example, path, opset, max(1, -(-min_size // 8)), max_size // 8)
+        except Exception as e:  # noqa: BLE001 - any exporter failure sends "auto" to the fallback
+            if exporter == "dynamo":
+                raise
+            log.warning("torch.export-based ONNX export failed (%s: %s); using the TorchScript exporter",
+                        type(e).__name__, str(e).splitlines()[0] if str(e) else "")
+            used = "torchscript"
+    if used == "torchscript":
+        _export_torchscript(wrapped, example, path, opset)
     graph = onnx.load(str(path))
     onnx.checker.check_model(graph)
     names = tuple(o.name for o in graph.graph.output)
@@ -79,20 +82,25 @@ def export_onnx(model: nn.Module, path: str | Path, opset: int = 18, example_siz
 
 
 def _export_torchscript(wrapped: nn.Module, example: tuple[torch.Tensor], path: Path, opset: int) -> None:
-    torch.onnx.export(wrapped, example, str(path), opset_version=opset, input_names=[INPUT_NAME],
-                      output_names=list(OUTPUT_NAMES), dynamo=False,
-                      dynamic_axes={INPUT_NAME: {0: "batch", 2: "height", 3: "width"},
-                                    "des": {0: "batch", 2: "des_height", 3: "des_width"},
-                                    "det": {0: "batch", 2: "height", 3: "width"},
-                                    "qlt": {0: "batch", 2: "height", 3: "width"}})
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer warnings
+        torch.onnx.export(wrapped, example, str(path), opset_version=opset, input_names=[INPUT_NAME],
+                          output_names=list(OUTPUT_NAMES), dynamo=False,
+                          dynamic_axes={INPUT_NAME: {0: "batch", 2: "height", 3: "width"},
+                                        "des": {0: "batch", 2: "des_height", 3: "des_width"},
+                                        "det": {0: "batch", 2: "height", 3: "width"},
+                                        "qlt": {0: "batch", 2: "height", 3: "width"}})
 
 
-def _export_dynamo(wrapped: nn.Module, example: tuple[torch.Tensor], path: Path, opset: int, max_size: int) -> None:
+def _export_dynamo(wrapped: nn.Module, example: tuple[torch.Tensor], path: Path, opset: int,
+                   min_cells: int, max_cells: int) -> None:
     from torch.export import Dim
 
     batch = Dim("batch", min=1, max=1024)
-    h8 = Dim("h8", min=1, max=max_size // 8)
-    w8 = Dim("w8", min=1, max=max_size // 8)
+    h8 = Dim("h8", min=min_cells, max=max_cells)  # H = 8 * h8
+    w8 = Dim("w8", min=min_cells, max=max_cells)
     program = torch.onnx.export(wrapped, example, dynamo=True, opset_version=opset, input_names=[INPUT_NAME],
                                 output_names=list(OUTPUT_NAMES),
                                 dynamic_shapes={"image": {0: batch, 2: 8 * h8, 3: 8 * w8}},

@@ -145,7 +145,8 @@ def compare_precisions(fp32_path: str | Path, int8_path: str | Path, images: Seq
 
     Returns medians over images of: ``det_max_abs`` (max |det_int8 - det_fp32|), ``des_cosine``
     (mean cosine between the two dense descriptor maps), ``keypoint_agreement`` (fraction of int8
-    keypoints within ``match_px`` of an fp32 keypoint), ``descriptor_cosine`` (at agreeing keypoints).
+    keypoints within ``match_px`` of an fp32 keypoint, both the top N = round(0.001 h w) at one scale
+    with no detection threshold), ``descriptor_cosine`` (at agreeing keypoints).
     The accuracy change on a benchmark is measured by ``astrofeat evaluate`` with both files.
     """
     from scipy.spatial import cKDTree
@@ -153,7 +154,7 @@ def compare_precisions(fp32_path: str | Path, int8_path: str | Path, images: Seq
     from astrofeat.deploy.onnx_runtime import OnnxExtractor
     from astrofeat.eval.config import DetectConfig
 
-    cfg = DetectConfig(pyramid=False)
+    cfg = DetectConfig(pyramid=False, detection_threshold=0.0)  # the full budget N, whatever the weights
     fp32, int8 = OnnxExtractor(fp32_path, cfg), OnnxExtractor(int8_path, cfg)
     rows = []
     for item in images:

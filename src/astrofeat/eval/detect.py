@@ -112,6 +112,8 @@ def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, bor
 
     Returns ``xy (n, 2) int64`` level pixel coordinates and ``scores (n,) float32``.
     """
+    import cv2
+
     det = np.asarray(det, np.float32)
     qlt = np.asarray(qlt, np.float32)
     if det.ndim != 2 or qlt.shape != det.shape:
@@ -120,7 +122,8 @@ def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, bor
     # detection; a plateau of both (a saturated map) would make every pixel a maximum, so of tied
     # neighbouring maxima only those without a tied maximum before them in raster order are kept
     smooth = ndimage.uniform_filter(det.astype(np.float64), size=3, mode="nearest") + 1e-7 * det
-    peaks = smooth == ndimage.maximum_filter(smooth, size=3, mode="nearest")
+    # cv2.dilate is the same 3x3 maximum (replicated border = scipy's "nearest"), exactly, ~20x faster
+    peaks = smooth == cv2.dilate(smooth, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
     tied = np.zeros_like(peaks)
     for dy, dx in ((-1, -1), (-1, 0), (-1, 1), (0, -1)):
         prev = np.zeros_like(peaks)

@@ -25,14 +25,17 @@ Sampling for ``L_APκ`` (sec. III-A-2, last paragraph), per batch:
   of the batch; for each query those in its own image 2 closer than ``r_neg`` to the true location
   take no part.
 
-Memory: the similarity list of a query has ``M = 1 + K_ring + N_d`` entries. For the paper's
-training batch (8 pairs of 224², D = 128, full flow) there are Q = 6272 queries, N_d = 6272
-distractors and K_ring = 112 (r_neg = 19, width 1), so Q x M ~ 40 M similarities; AP over all of
-them at once would keep ~1.3 GB for the backward pass. The queries are therefore processed in
-chunks of ``ap_chunk_elements // M`` under activation checkpointing: only the sampled query and
-distractor descriptors (Q x D, N_d x D: 3.2 MB each) are kept, and a chunk's intermediates (~100 MB
-at the default 4 M elements, mostly the ring's gathered descriptors and the bin scatter indices) live
-only while it is computed. Measured numbers are in docs/losses.md.
+Memory and work: a query's list has ``M = 1 + K_ring + N_d`` entries. For the paper's training
+batch (8 pairs of 224², D = 128, full flow) there are Q = 6272 queries, N_d = 6272 distractors and
+K_ring = 120 (r_neg = 19, width 1), so Q x M ~ 40 M similarities (160 MB in float32 if stored, and
+several times that for the autograd of a histogram AP). None of it is stored: with one positive per
+query the quantised AP needs only two cumulative bin counts per query (:mod:`astrofeat.losses.ap`),
+the distractor counts are computed from the matrix product in cache-sized chunks and recomputed in
+the backward pass, and the positive/ring similarities are gathered in chunks by
+:func:`~astrofeat.losses.common.gathered_cosine`, which keeps only its inputs. What remains are the
+sampled descriptors (Q x D and N_d x D, 3.2 MB each), Q x 125 ring similarities, the pairs'
+own-distractor blocks (Q x N_d / B in all, 20 MB) and the full-size gradient buffers of the descriptor
+maps (205 MB each at this size). Measured numbers are in docs/losses.md.
 """
 from __future__ import annotations
 

@@ -21,13 +21,15 @@ class DenseFeatureNet(nn.Module):
 
     Attributes: ``stride`` (descriptor-map stride s), ``descriptor_dim`` (D), ``size_multiple`` (H and
     W must be multiples of it), ``native_multiple`` (sizes that need no internal padding),
-    ``arch_name`` (registry name, set by :func:`astrofeat.models.registry.build`), ``config``.
+    ``min_size`` (smallest H and W), ``arch_name`` (registry name, set by
+    :func:`astrofeat.models.registry.build`), ``config``.
     """
 
     stride: int = 1
     descriptor_dim: int = 128
     size_multiple: int = 8
     native_multiple: int = 8
+    min_size: int = 8
     arch_name: str = ""
 
     def check_input(self, x: torch.Tensor) -> None:
@@ -40,6 +42,8 @@ class DenseFeatureNet(nn.Module):
         if h % m != 0 or w % m != 0:
             raise ValueError(f"{name}: image height and width must be multiples of {m}, got {h}x{w} "
                              f"(pad or crop the image first)")
+        if h < self.min_size or w < self.min_size:
+            raise ValueError(f"{name}: image must be at least {self.min_size}x{self.min_size}, got {h}x{w}")
 
     @staticmethod
     def output(des_raw: torch.Tensor, det_logits: torch.Tensor, det: torch.Tensor,

@@ -38,6 +38,7 @@ class DISK(DenseFeatureNet):
         self.descriptor_dim = cfg.descriptor_dim
         self.unet = UNet(1, cfg.descriptor_dim + 1, cfg.down, cfg.up, cfg.kernel_size)
         self.native_multiple = self.unet.native_multiple
+        self.min_size = self.unet.min_size
 
     def forward(self, x: torch.Tensor, raw: bool = False) -> dict[str, torch.Tensor]:
         self.check_input(x)

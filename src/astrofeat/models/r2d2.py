@@ -76,6 +76,7 @@ class R2D2U(DenseFeatureNet):
         self.descriptor_dim = cfg.descriptor_dim
         self.unet = UNet(1, cfg.unet_out, cfg.down, cfg.up, cfg.kernel_size)
         self.native_multiple = self.unet.native_multiple
+        self.min_size = self.unet.min_size
         self.descriptor = nn.Conv2d(cfg.unet_out, cfg.descriptor_dim, 1)
         self.repeatability = ScoreHead(cfg.descriptor_dim, 1)
         self.reliability = ScoreHead(cfg.descriptor_dim, 1)

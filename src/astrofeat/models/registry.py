@@ -184,7 +184,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> Den
         raise ValueError(f"{d}: {WEIGHTS_FILE} missing")
     try:
         model = build(name, doc.get("config") or {})
-    except ConfigError as e:
+    except (ConfigError, ValueError, TypeError) as e:
         raise ValueError(f"{d / META_FILE}: config does not fit {name}: {e}") from None
     expected_hash = doc.get("weights_sha256")
     if expected_hash and _sha256(weights) != expected_hash:

@@ -33,6 +33,7 @@ class UNet(nn.Module):
     ``up``: widths of all up-blocks but the last, whose width is ``out_channels``.
     H and W must be multiples of 8; sizes that are not multiples of ``2 ** len(down-blocks)`` (16 by
     default) are padded by edge replication on the bottom/right and cropped back after the network.
+    The smallest size is ``min_size`` (32 by default: instance norm needs a 2x2 deepest map).
     """
 
     def __init__(self, in_channels: int = 1, out_channels: int = 128, down: Sequence[int] = (16, 32, 64, 64, 64),
@@ -53,6 +54,8 @@ class UNet(nn.Module):
             self.up.append(PreActConv(below + skip, width, kernel_size))
             below = width
         self.native_multiple = 2 ** len(self.down)
+        # instance norm needs more than one pixel at the deepest level
+        self.min_size = 2 * self.native_multiple
         self.out_channels = out_channels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -1,6 +1,7 @@
 """``astrofeat train CONFIG [overrides...] [--resume] [--out DIR] [--device cpu|cuda]``."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import List, Optional
 
@@ -24,11 +25,15 @@ def train_cmd(
     from astrofeat.train.config import load_train_config
     from astrofeat.train.loop import train
 
+    overrides = list(overrides or [])
+    if config is not None and "=" in config.name and not config.is_file():
+        # `astrofeat train --resume --out DIR train.steps=N`: the first override landed in CONFIG
+        overrides.insert(0, str(config))
+        config = None
     if config is None:
         if not (resume and out is not None):
             raise typer.BadParameter("give a CONFIG file (or --resume with --out of an existing run)")
         config = out / "config.yaml"
-    overrides = list(overrides or [])
     if device is not None:
         overrides.append(f"runtime.device={device}")
     cfg = load_train_config(config, overrides)
@@ -38,6 +43,8 @@ def train_cmd(
         raise typer.BadParameter(f"{out} already holds a run; pass --resume to continue it or choose another --out",
                                  param_hint="--out")
     summary = train(cfg, out, resume=resume, until=stop_after)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
     best = summary["best"]
     msg = f"{out}: step {summary['step']}/{cfg.train.steps}, {summary['wall_time_s']:.0f} s"
     if best:

@@ -329,7 +329,8 @@ class Trainer:
         logs["val"].write({"step": self.step, **metrics})
         if logs["tb"] is not None:
             for k, v in metrics.items():
-                logs["tb"].add_scalar(f"val/{k}", v, self.step)
+                if math.isfinite(v):  # e.g. MMA is NaN without matches
+                    logs["tb"].add_scalar(f"val/{k}", v, self.step)
         if not self.best or value > self.best.get("value", -math.inf):
             self.best = {"metric": key, "value": value, "step": self.step, "metrics": metrics}
             save_checkpoint(self.model, self.out / "best", self._meta(metrics))
@@ -417,7 +418,8 @@ class Trainer:
             logs["train"].write({"step": self.step, "wall_time_s": round(self.wall_time, 2), **terms})
             if logs["tb"] is not None:
                 for k, v in terms.items():
-                    logs["tb"].add_scalar(f"train/{k}", v, self.step)
+                    if math.isfinite(v):
+                        logs["tb"].add_scalar(f"train/{k}", v, self.step)
 
     def _barrier(self) -> None:
         if self.world > 1:

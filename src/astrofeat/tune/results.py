@@ -50,8 +50,8 @@ def collect(out: str | Path, space: SearchSpace, r_max: int,
             statuses: Mapping[str, str] | None = None) -> tuple[list[dict], list[dict]]:
     """(trials, rows) read from ``out/ray``: one dict per trial, one per reported validation.
 
-    statuses: trial id -> Ray status (TERMINATED, ERROR, RUNNING, PENDING); missing ones are inferred
-    (ERROR if the trial left an error file, TERMINATED if it reached ``r_max``, else UNFINISHED).
+    statuses: trial id -> status as the driver saw the trial end (TERMINATED, ERROR) or Ray reports it
+    (RUNNING, PENDING); a missing one is TERMINATED if the trial reached ``r_max``, else UNFINISHED.
     """
     exp = Path(out) / EXPERIMENT
     trials, rows = [], []
@@ -70,13 +70,12 @@ def collect(out: str | Path, space: SearchSpace, r_max: int,
         if reports:
             trial_id = str(reports[-1].get("trial_id", trial_id))
         error = None
-        for name in ("error.txt",):
-            if (d / name).is_file():
-                text = (d / name).read_text().strip().splitlines()
-                error = text[-1][:300] if text else "error"
+        if (d / "error.txt").is_file():
+            text = (d / "error.txt").read_text().strip().splitlines()
+            error = text[-1][:300] if text else "error"
         status = (statuses or {}).get(trial_id)
         if status is None:
-            status = "ERROR" if error else ("TERMINATED" if reports and reports[-1]["step"] >= r_max else "UNFINISHED")
+            status = "TERMINATED" if reports and reports[-1]["step"] >= r_max else "UNFINISHED"
         objectives = [float(r.get("objective", -math.inf)) for r in reports]
         finite = [(o, r["step"]) for o, r in zip(objectives, reports) if math.isfinite(o)]
         best, best_step = max(finite) if finite else (None, None)

@@ -260,7 +260,8 @@ def run_search(cfg: SearchConfig | None, out: str | Path, resume: bool = False) 
         trainable = tune.with_resources(tune.with_parameters(run_trial_entry, search=search, out=str(out)),
                                         tune.PlacementGroupFactory([trial_resources(cfg.resources)]))
         if resume:
-            tuner = tune.Tuner.restore(str(out / EXPERIMENT), trainable, resume_unfinished=True, resume_errored=True)
+            tuner = tune.Tuner.restore(str(out / EXPERIMENT), trainable, resume_unfinished=True,
+                                       resume_errored=False)  # a trial that used up its retries stays failed
         else:
             sampler = optuna.samplers.GPSampler(seed=cfg.searcher.seed, n_startup_trials=cfg.searcher.gp_startup_trials,
                                                 warn_independent_sampling=False)
@@ -280,10 +281,9 @@ def run_search(cfg: SearchConfig | None, out: str | Path, resume: bool = False) 
                     failure_config=tune.FailureConfig(max_failures=cfg.max_failures, fail_fast=False),
                     checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
                     callbacks=[ResultsCallback(str(out), search)]))
-        grid = tuner.fit()
-        statuses = {Path(r.path).name: ("ERROR" if r.error is not None else "TERMINATED") for r in grid}
-        statuses.update(_finished(out))
-    trials = write_results(out, space, a.r_max, statuses)
+        tuner.fit()
+    # statuses as the driver saw trials end; a trial missing there did not finish (Ctrl-C, SIGTERM)
+    trials = write_results(out, space, a.r_max, _finished(out))
     if cfg.report.enabled and any(t["score"] is not None for t in trials):
         from astrofeat.tune.report import write_report
 
