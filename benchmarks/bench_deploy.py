@@ -31,15 +31,15 @@ REPO = Path(__file__).resolve().parents[1]
 def busiest_processes(n: int = 6) -> list[str]:
     """The n processes using the most CPU right now (ps), this one excluded."""
     try:
-        out = subprocess.run(["ps", "-eo", "pcpu,rss,args", "--sort=-pcpu"], capture_output=True, text=True,
+        out = subprocess.run(["ps", "-eo", "pid,pcpu,rss,args", "--sort=-pcpu"], capture_output=True, text=True,
                              timeout=10).stdout.splitlines()[1:]
     except (OSError, subprocess.SubprocessError):
         return []
     rows = []
     for line in out:
-        if str(os.getpid()) in line or "ps -eo" in line:
+        pid, pcpu, rss, args = line.strip().split(None, 3)
+        if int(pid) == os.getpid() or args.startswith("ps -eo"):
             continue
-        pcpu, rss, args = line.strip().split(None, 2)
         rows.append(f"{float(pcpu):5.1f} % CPU, {int(rss) / 1024:6.0f} MB: {args[:110]}")
         if len(rows) == n:
             break
@@ -109,6 +109,8 @@ def main() -> None:
     ap.add_argument("--time-limit", type=float, default=60.0)
     ap.add_argument("--exporter", default="dynamo")
     ap.add_argument("--images", default=None, help="bench images (default: Moon-texture tiles)")
+    ap.add_argument("--methods", default=None, help="comma-separated, as `astrofeat bench --methods`")
+    ap.add_argument("--threads", default="1,all")
     ap.add_argument("--extract", type=Path, default=None, help="a rendered dataset (or image folder) to extract")
     ap.add_argument("--results", type=Path, default=REPO / "benchmarks" / "results" / "deploy.md")
     args = ap.parse_args()
@@ -118,7 +120,9 @@ def main() -> None:
     load_before, procs_before = os.getloadavg(), busiest_processes()
     t0 = time.perf_counter()
     cfg = BenchConfig(size=args.size, count=args.count, repeats=args.repeats, time_limit_s=args.time_limit,
-                      exporter=args.exporter, images=args.images)
+                      exporter=args.exporter, images=args.images, threads=tuple(args.threads.split(",")))
+    if args.methods:
+        cfg.methods = tuple(args.methods.split(","))
     res = run_bench(cfg, args.out, echo=lambda m: print(m, file=sys.stderr, flush=True))
     bench_s = time.perf_counter() - t0
     procs_after = busiest_processes()

@@ -114,6 +114,9 @@ def test_onnx_extractor_metadata_config_and_stride_probe(lafe, tmp_path: Path) -
     import onnx
 
     ex = OnnxExtractor(lafe["onnx"], SINGLE)
+    ops = {n.op_type for n in onnx.load(str(lafe["onnx"])).graph.node}
+    assert "Softplus" not in ops and {"Exp", "Log", "Relu"} <= ops  # rewritten for ONNX Runtime's kernels
+    assert ex.metadata["softplus_rewritten"] == "1" and ex.metadata["exporter"] == "torchscript"
     cfg = ex.config()
     assert cfg["precision"] == "fp32" and cfg["architecture"] == "lafe" and len(cfg["onnx_sha256"]) == 64
     assert cfg["detect"]["pyramid"] is False
@@ -155,8 +158,7 @@ def test_int8_export_is_calibrated_and_close_to_fp32(lafe, tmp_path: Path) -> No
         write_png(cal / f"c{i}.png", np.rint(_image(96, 96, seed=10 + i) * 255).astype(np.uint8))
     (cal / "broken.png").write_bytes(b"\x89PNG broken")
     out = tmp_path / "lafe-int8.onnx"
-    res = export_model(lafe["ckpt"], out, int8=True, calibration=cal, calibration_images=8, calibration_size=96,
-                       exporter="torchscript")
+    res = export_model(lafe["onnx"], out, int8=True, calibration=cal, calibration_images=8, calibration_size=96)
     assert res.precision == "int8" and res.quantization["calibration_images"] == 4
     assert len(res.quantization["calibration_skipped"]) == 1
     ops = {n.op_type for n in onnx.load(str(out)).graph.node}
@@ -167,8 +169,11 @@ def test_int8_export_is_calibrated_and_close_to_fp32(lafe, tmp_path: Path) -> No
     assert res.fidelity["des_cosine"] > 0.95 and res.fidelity["det_max_abs"] < 0.05
     f = ex.extract(_image(96, 128, seed=1))
     assert len(f) > 0 and np.allclose(np.linalg.norm(f.descriptors, axis=1), 1, atol=1e-4)
+    assert res.metadata["architecture"] == "lafe" and res.metadata["stride"] == "8"
     with pytest.raises(ValueError, match="--calibration"):
         export_model(lafe["ckpt"], tmp_path / "x.onnx", int8=True)
+    with pytest.raises(ValueError, match="precision is int8"):
+        export_model(out, tmp_path / "y.onnx", int8=True, calibration=cal)
     with pytest.raises(ValueError, match=r"\.onnx"):
         export_model(lafe["ckpt"], tmp_path / "x.bin")
 
@@ -393,3 +398,17 @@ def test_cli_export_with_torch_export_fp32_and_int8(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     assert "int8: calibrated on 4 images" in res.output
     assert OnnxExtractor(tmp_path / "lafe-int8.onnx").precision == "int8"
+
+
+def test_extract_detection_options() -> None:
+    from astrofeat.config import ConfigError
+    from astrofeat.deploy.extract import detect_config
+
+    cfg = detect_config(top_k=5, overrides=["border=8", "detect.max_size=2048"])
+    assert (cfg.density, cfg.max_features, cfg.border, cfg.max_size, cfg.pyramid) == (1.0, 5, 8, 2048, True)
+    cfg = detect_config(density=0.002, threshold=0.2, pyramid=False)
+    assert (cfg.density, cfg.max_features, cfg.detection_threshold, cfg.pyramid) == (0.002, None, 0.2, False)
+    with pytest.raises(ConfigError, match="bogus"):
+        detect_config(overrides=["bogus=1"])
+    with pytest.raises(ValueError, match="--top-k"):
+        detect_config(top_k=0)

@@ -62,6 +62,15 @@ def test_bad_sizes_raise(models: dict, name: str) -> None:
         model(torch.rand(64, 64))
 
 
+def test_smallest_sizes(models: dict) -> None:
+    with pytest.raises(ValueError, match="at least 32x32"):  # instance norm needs a 2x2 deepest map
+        models["hafe-disk"](torch.rand(1, 1, 16, 64))
+    with torch.no_grad():
+        assert models["hafe-r2d2"](torch.rand(1, 1, 32, 40))["det"].shape == (1, 1, 32, 40)
+        assert models["lafe"](torch.rand(1, 1, 8, 8))["des"].shape == (1, 128, 1, 1)
+        assert models["r2d2-vgg"](torch.rand(1, 1, 8, 8))["det"].shape == (1, 1, 8, 8)
+
+
 @pytest.mark.parametrize("name", ["hafe-r2d2", "hafe-disk", "r2d2-vgg", "lafe"])
 def test_raw_outputs_for_losses(models: dict, name: str) -> None:
     model = models[name]

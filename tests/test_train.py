@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,24 @@ def write_tiny_dataset(root: Path, seed: int = 0) -> Path:
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory) -> Path:
     return write_tiny_dataset(tmp_path_factory.mktemp("tiny") / "ds")
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory) -> Path:
+    """A tiny rendered world (procedural body, exact flows): 6 pairs of 96 px, 2 of them val."""
+    from astrofeat.world.job import RenderConfig, render_dataset
+
+    old = os.environ.get("ASTROFEAT_CACHE_DIR")
+    os.environ["ASTROFEAT_CACHE_DIR"] = str(tmp_path_factory.getbasetemp() / "cache")  # not the user's cache
+    try:
+        return render_dataset(tmp_path_factory.mktemp("rendered") / "ds", RenderConfig(
+            pairs=6, size=96, seed=7, detail_faces=5000, light="same", split_val=0.34, progress=False),
+            contact_sheet=False)
+    finally:
+        if old is None:
+            os.environ.pop("ASTROFEAT_CACHE_DIR", None)
+        else:
+            os.environ["ASTROFEAT_CACHE_DIR"] = old
 
 
 @pytest.fixture(autouse=True)
@@ -164,10 +183,11 @@ MODELS = [("hafe-r2d2", "r2d2"), ("hafe-disk", "disk"), ("r2d2-vgg", "r2d2"), ("
 
 
 @pytest.mark.parametrize("model,loss", MODELS)
-def test_twenty_steps_of_every_model(tiny, teacher, tmp_path, model, loss):
+def test_twenty_steps_of_every_model(rendered, teacher, tmp_path, model, loss):
     import astrofeat
 
-    cfg = config(tiny, model, loss, teacher=teacher if loss == "distill" else "", **{"train.checkpoint_every": 10})
+    cfg = config(rendered, model, loss, teacher=teacher if loss == "distill" else "", **{"train.checkpoint_every": 10,
+                 "data.augment.min_edge": 64, "data.augment.max_edge": 96})
     before = {k: v.clone() for k, v in Trainer(cfg, tmp_path / "init").model.state_dict().items()}
     summary = Trainer(cfg, tmp_path / "run").fit()
     assert summary["step"] == 20 and summary["skipped"] == 0

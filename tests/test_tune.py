@@ -482,7 +482,6 @@ def test_killed_driver_resumes_without_rerunning_finished_trials(tmp_path, ray_r
     assert ray_processes(ray_root) == []
 
 
-@pytest.mark.slow
 def test_two_node_loopback_cluster_runs_trials_on_both_nodes(tmp_path, monkeypatch):
     """`ray start --head` and `ray start --address` (127.0.0.1, one CPU and one tune_slot each, their
     own temp dirs and ports): four trials needing a tune_slot each run on both nodes."""

@@ -198,17 +198,20 @@ def _network_checkpoint(name: str, work: Path, echo) -> tuple[str, str, str]:
 
 
 def _export(ckpt: str, out: Path, backend: str, cfg: BenchConfig, images: list[Path], echo) -> str:
-    from astrofeat.deploy.export import export_model
+    """fp32 export of checkpoint ``ckpt``; for int8, quantisation of that fp32 file (exported once)."""
+    from astrofeat.deploy.export import export_model, quantize_onnx
 
-    echo(f"bench: exporting {ckpt} to {out.name} ({cfg.exporter} exporter{', int8' if backend == 'int8' else ''})")
+    fp32 = out.with_name(out.name.replace("-int8.onnx", "-onnx.onnx"))
+    if not fp32.is_file():
+        echo(f"bench: exporting {ckpt} to {fp32.name} ({cfg.exporter} exporter)")
+        export_model(ckpt, fp32, exporter=cfg.exporter)
     if backend == "int8":
+        echo(f"bench: quantising {fp32.name} to {out.name} (int8, calibrated on {cfg.calibration_images} bench images)")
         listing = out.with_suffix(".calibration.txt")
         listing.write_text("".join(f"{p.resolve()}\n" for p in images))
-        export_model(ckpt, out, int8=True, calibration=listing, calibration_images=cfg.calibration_images,
-                     calibration_size=cfg.size, exporter=cfg.exporter)
-    else:
-        export_model(ckpt, out, exporter=cfg.exporter)
-    return str(out)
+        quantize_onnx(fp32, out, listing, calibration_images=cfg.calibration_images, calibration_size=cfg.size)
+        return str(out)
+    return str(fp32)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -444,7 +447,7 @@ def run_bench(cfg: BenchConfig, out: str | Path, echo=print) -> BenchResult:
     rows = [_summarise(m, t, runs[(mi, t)]) for t in threads for mi, m in enumerate(methods)]
     checks = acceptance_checks(rows)
     settings = {**asdict(cfg), "threads": threads, "methods": [asdict(m) for m in methods],
-                "images": [str(p) for p in images], "seconds": time.perf_counter() - t0}
+                "image_source": cfg.images, "images": [str(p) for p in images], "seconds": time.perf_counter() - t0}
     machine = {**machine_info(), "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg())}
     result = BenchResult(rows, checks, machine, settings)
     result.markdown = to_markdown(result)
@@ -459,13 +462,14 @@ def to_markdown(res: BenchResult) -> str:
     s, m = res.settings, res.machine
     lines = [f"## Feature extraction at {s['size']}x{s['size']}, single scale",
              "",
-             f"Machine: {m['cpu']}, {m['cores']} cores; load average {m['loadavg_before'][0]:.1f} before, "
-             f"{m['loadavg_after'][0]:.1f} after (other jobs were running when above 0). ONNX Runtime "
+             f"Machine: {m['cpu']}, {m['cores']} cores; 1-minute load average {m['loadavg_before'][0]:.1f} before, "
+             f"{m['loadavg_after'][0]:.1f} after (above the core count, other jobs competed for the CPU). ONNX Runtime "
              f"{m['onnxruntime']}, OpenCV {m['opencv']}" + (f", torch {m['torch']}" if "torch" in m else "") + ".",
-             f"{len(s['images'])} images ({'Moon-texture tiles ' + str(s['source_size']) + '^2' if s['images'] is None else 'from ' + str(s['images'])}"
-             f" on disk, first one a warm-up), {s['repeats']} round-robin runs per method in fresh processes, "
+             f"{len(s['images'])} images ("
+             + (f"Moon-texture tiles {s['source_size']}^2" if s["image_source"] is None else f"from {s['image_source']}")
+             + f" on disk, the first a warm-up), {s['repeats']} round-robin runs per method in fresh processes, "
              f"median per image over all timed images; budget N = round({s['density']} h w); detection threshold "
-             f"{s['threshold']}; ONNX graphs from the {s['exporter']} exporter.",
+             f"{s['threshold']}; graphs of NAME:onnx / NAME:int8 methods from the {s['exporter']} exporter.",
              "",
              "| method | threads | per image (ms) | load | resize | inference | sparse | save | features | "
              "peak RSS (MB) | runs' medians (ms) | weights |",

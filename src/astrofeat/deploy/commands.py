@@ -9,7 +9,8 @@ import typer
 
 
 def export_cmd(
-    model: str = typer.Argument(..., help="shipped network name (lafe, hafe-r2d2, ...) or checkpoint folder"),
+    model: str = typer.Argument(..., help="shipped network name (lafe, hafe-r2d2, ...), checkpoint folder, or "
+                                          "an fp32 .onnx file to quantise with --int8"),
     out: Path = typer.Option(..., "--out", "-o", help="ONNX file to write (.onnx)"),
     int8: bool = typer.Option(False, "--int8", help="static int8 quantisation (QDQ, per-channel weights)"),
     calibration: Optional[str] = typer.Option(None, help="images for --int8 calibration: a pair dataset (its "

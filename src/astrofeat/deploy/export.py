@@ -127,9 +127,10 @@ def export_model(spec, out: str | Path, int8: bool = False, calibration: str | P
     """Export network ``spec`` to ``out`` (.onnx): fp32, or with ``int8`` statically quantised on
     ``calibration_images`` images drawn from ``calibration`` (a pair dataset, folder, list or glob).
 
-    ``exporter``: ``"dynamo"`` (torch.export, the default) or ``"torchscript"`` (much faster to run,
-    same outputs). For int8 the result also holds the int8-vs-fp32 fidelity on those calibration images
-    (:func:`astrofeat.deploy.quantize.compare_precisions`).
+    ``spec`` may also be an fp32 ``.onnx`` file written by this function: with ``int8`` it is only
+    quantised (:func:`quantize_onnx`). ``exporter``: ``"dynamo"`` (torch.export, the default) or
+    ``"torchscript"`` (much faster to run, same outputs). For int8 the result also holds the
+    int8-vs-fp32 fidelity on calibration images (:func:`astrofeat.deploy.quantize.compare_precisions`).
     """
     from astrofeat.deploy.onnx_export import export_onnx
 
@@ -138,34 +139,59 @@ def export_model(spec, out: str | Path, int8: bool = False, calibration: str | P
         raise ValueError(f"--out {out}: the file name must end in .onnx")
     if int8 and calibration is None:
         raise ValueError("--int8 needs --calibration DATASET (a pair dataset, image folder, list or glob)")
-    images = []
-    if int8:
-        from astrofeat.deploy.inputs import image_source
-        from astrofeat.deploy.quantize import pick
-
-        images = pick(image_source(calibration), calibration_images, seed)
+    quant = dict(calibration=calibration, calibration_images=calibration_images, calibration_size=calibration_size,
+                 calibration_method=calibration_method, per_channel=per_channel, seed=seed)
+    if isinstance(spec, (str, Path)) and str(spec).lower().endswith(".onnx"):
+        if not int8:
+            raise ValueError(f"{spec}: already an ONNX file; pass --int8 to quantise it")
+        return quantize_onnx(spec, out, **quant)
     model, source = load_network(spec, random_init)
     meta = model_metadata(model, source)
     work = Path(tempfile.mkdtemp(prefix="astrofeat_export_"))
     try:
         fp32 = work / "fp32.onnx"
-        exporter = export_onnx(model, fp32, opset=opset, exporter=exporter)
-        meta["softplus_rewritten"] = str(rewrite_softplus(fp32))
+        used = export_onnx(model, fp32, opset=opset, exporter=exporter)
+        meta.update(exporter=used, softplus_rewritten=str(rewrite_softplus(fp32)))
         write_metadata(fp32, meta)
+        if int8:
+            return quantize_onnx(fp32, out, **quant)
         out.parent.mkdir(parents=True, exist_ok=True)
-        if not int8:
-            shutil.move(str(fp32), out)
-            return ExportResult(out, meta["architecture"], "fp32", exporter, meta)
-        from astrofeat.deploy.quantize import compare_precisions, quantize_int8
+        shutil.move(str(fp32), out)
+        return ExportResult(out, meta["architecture"], "fp32", used, meta)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
+
+def quantize_onnx(fp32_path: str | Path, out: str | Path, calibration: str | Path, calibration_images: int = 32,
+                  calibration_size: int | None = 512, calibration_method: str = "minmax", per_channel: bool = True,
+                  seed: int = 0) -> ExportResult:
+    """An int8 copy of the fp32 ONNX file ``fp32_path`` at ``out``, calibrated on ``calibration_images``
+    images drawn from ``calibration``; its metadata is the fp32 file's with precision int8 and the
+    calibration recorded."""
+    import onnx
+
+    from astrofeat.deploy.inputs import image_source
+    from astrofeat.deploy.quantize import compare_precisions, pick, quantize_int8
+
+    fp32_path, out = Path(fp32_path), Path(out)
+    if fp32_path.resolve() == out.resolve():
+        raise ValueError(f"--out {out}: must differ from the fp32 file")
+    images = pick(image_source(calibration), calibration_images, seed)
+    meta = {p.key[len(META_PREFIX):]: p.value for p in onnx.load(str(fp32_path), load_external_data=False).metadata_props
+            if p.key.startswith(META_PREFIX)}
+    if meta.get("precision", "fp32") != "fp32":
+        raise ValueError(f"{fp32_path}: precision is {meta['precision']}, quantise an fp32 file")
+    work = Path(tempfile.mkdtemp(prefix="astrofeat_quant_out_"))
+    try:
         q8 = work / "int8.onnx"
-        summary = quantize_int8(fp32, q8, images, calibration_size, per_channel, calibration_method)
+        summary = quantize_int8(fp32_path, q8, images, calibration_size, per_channel, calibration_method)
         meta = {**meta, "precision": "int8", "calibration": json.dumps(
             {"source": str(calibration), "images": summary["calibration_images"], "size": calibration_size,
              "method": calibration_method, "per_channel": per_channel})}
         write_metadata(q8, meta)
-        fidelity = compare_precisions(fp32, q8, images[:8], calibration_size)
+        fidelity = compare_precisions(fp32_path, q8, images[:8], calibration_size)
+        out.parent.mkdir(parents=True, exist_ok=True)
         shutil.move(str(q8), out)
-        return ExportResult(out, meta["architecture"], "int8", exporter, meta, summary, fidelity)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    return ExportResult(out, meta.get("architecture", ""), "int8", meta.get("exporter", ""), meta, summary, fidelity)

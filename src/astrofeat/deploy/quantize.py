@@ -95,6 +95,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: Sequence[
 
     import onnx
 
+    from astrofeat.deploy.export import REWRITE_PREFIX
+
     if method not in CALIBRATION_METHODS:
         raise ValueError(f"calibration method {method!r}: expected one of {CALIBRATION_METHODS}")
     fp32_path, out_path = Path(fp32_path), Path(out_path)
@@ -110,8 +112,12 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: Sequence[
             log.warning("quantisation pre-processing failed (%s); quantising the graph as exported", e)
             shutil.copyfile(fp32_path, pre)
         tmp_out = work / "int8.onnx"
+        # eq. (1)'s softplus chain stays float: its Exp / Log have no integer kernels anyway
+        keep_float = [n.name for n in onnx.load(str(pre), load_external_data=False).graph.node
+                      if n.name.startswith(REWRITE_PREFIX)]
         quantize_static(str(pre), str(tmp_out), reader, quant_format=QuantFormat.QDQ, per_channel=per_channel,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=calibrate,
+                        nodes_to_exclude=keep_float,
                         extra_options={"WeightSymmetric": True, "ActivationSymmetric": False},
                         calibration_providers=["CPUExecutionProvider"])
         used = len(reader.images) - len(reader.skipped)

@@ -59,7 +59,7 @@ def model_lines(name: str, size: int = 512) -> list[str]:
             f"parameters: {count_parameters(model):,}",
             f"MACs at {size}x{size}: {count_macs(model, size, size) / 1e9:.2f} G",
             f"output strides: des {model.stride} (D = {model.descriptor_dim}), det 1, qlt 1",
-            f"input: (B, 1, H, W), H and W multiples of {model.size_multiple}"
+            f"input: (B, 1, H, W), H and W multiples of {model.size_multiple}, at least {model.min_size}"
             + (f" (internally padded to multiples of {model.native_multiple})"
                if model.native_multiple > model.size_multiple else ""),
             f"shipped weights: {shipped if (shipped / META_FILE).is_file() else 'none yet'}"]

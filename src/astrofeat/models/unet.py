@@ -67,7 +67,7 @@ class UNet(nn.Module):
             skips.append(block(F.avg_pool2d(skips[-1], 2)))
         y = skips.pop()
         for block in self.up:
-            skip = skips.pop()  # x2 bilinear, written as "to the skip's size" (cheaper to export)
-            y = F.interpolate(y, size=(skip.shape[-2], skip.shape[-1]), mode="bilinear", align_corners=False)
-            y = block(torch.cat([y, skip], dim=1))
+            # scale_factor (not size=): keeps the channel count known to the TorchScript ONNX exporter
+            y = F.interpolate(y, scale_factor=2.0, mode="bilinear", align_corners=False)
+            y = block(torch.cat([y, skips.pop()], dim=1))
         return y[:, :, :h, :w]
