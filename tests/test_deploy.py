@@ -213,6 +213,10 @@ def test_collect_images_names_relative_to_each_root(tmp_path: Path) -> None:
     listing = tmp_path / "list.txt"
     listing.write_text("# two images\na/x.png\n\na/sub/y.png\n")
     assert [i.name for i in collect_images([listing])] == ["a/x.png", "a/sub/y.png"]
+    elsewhere = tmp_path / "lists" / "abs.txt"  # absolute entries outside the list's folder
+    elsewhere.parent.mkdir()
+    elsewhere.write_text(f"{tmp_path / 'a' / 'x.png'}\n{tmp_path / 'a' / 'sub' / 'y.png'}\n")
+    assert [i.name for i in collect_images([elsewhere])] == ["x.png", "sub/y.png"]
     assert [i.name for i in collect_images([str(tmp_path / "a" / "**" / "*.png")])] == ["sub/y.png", "x.png"]
     assert [i.name for i in collect_images([tmp_path / "a"], root=tmp_path)] == ["a/sub/y.png", "a/x.png"]
     write_png(tmp_path / "c" / "x.png", img)
@@ -364,8 +368,9 @@ def test_bench_acceptance_checks() -> None:
     assert checks["LAFE ONNX fp32"] is True
     assert checks["LAFE at least 20x faster than HAFE-R2D2"] is True  # torch vs torch: 25x
     assert checks["LAFE ONNX at least 20x faster than HAFE-R2D2 torch"] is True
+    rows.append(row("lafe", "onnx", 0.04, rss=450.0, precision="int8"))
     mem = [c for c in acceptance_checks(rows) if "memory" in c["check"]]
-    assert [c["passed"] for c in mem] == [True, False]
+    assert [c["passed"] for c in mem] == [True, False]  # ONNX Runtime processes only: fp32, int8
 
 
 @pytest.mark.slow

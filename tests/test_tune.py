@@ -9,6 +9,7 @@ temporary folders each test gives them (never by name: other Ray users may share
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import math
 import os
@@ -279,14 +280,20 @@ def test_concurrency_from_resources():
 # ------------------------------------------------------------------ surrogate report
 
 
-def test_surrogate_recovers_optimum_and_irrelevant_parameters():
+def test_surrogate_recovers_optimum_and_irrelevant_parameters(tmp_path):
     """f peaks at x = 0.3, wd = 1e-5; n, h and lam do not matter. The GP must find the optimum and give
-    the irrelevant parameters the longest length scales (Tables 4-6 "Scale": 100 = negligible)."""
-    space = SearchSpace([ParameterSpec("x", "a.x", "uni", [0.4, 0.5], [0.0, 1.0]),
-                         ParameterSpec("wd", "a.wd", "log", [1e-6, 1e-6], [1e-8, 1e-3]),
-                         ParameterSpec("n", "a.n", "int", [20, 22], [16, 32]),
-                         ParameterSpec("h", "a.h", "cat", [8], [6, 8, 12]),
-                         ParameterSpec("lam", "a.lam", "uni", [8, 12], [0.0, 20.0])])
+    the irrelevant parameters the longest length scales (Tables 4-6 "Scale": 100 = negligible); the
+    report of a search directory holding these trials says the same."""
+    from astrofeat.config import save_config
+    from astrofeat.tune.config import SearchConfig
+    from astrofeat.tune.report import write_report
+
+    specs = [ParameterSpec("x", "a.x", "uni", [0.4, 0.5], [0.0, 1.0], group="loss"),
+             ParameterSpec("wd", "a.wd", "log", [1e-6, 1e-6], [1e-8, 1e-3], group="opt"),
+             ParameterSpec("n", "a.n", "int", [20, 22], [16, 32], group="loss"),
+             ParameterSpec("h", "a.h", "cat", [8], [6, 8, 12], group="loss"),
+             ParameterSpec("lam", "a.lam", "uni", [8, 12], [0.0, 20.0], group="data", label="$\\lambda_r$")]
+    space = SearchSpace(specs)
     cfg = SyntheticConfig(optimum={"x": 0.3, "wd": 1e-5}, relevance={"n": 0, "h": 0, "lam": 0}, width=0.3).check(space)
     rng = np.random.default_rng(0)
     points = space.denormalise(space.snap(rng.random((60, len(space)))))
@@ -301,12 +308,38 @@ def test_surrogate_recovers_optimum_and_irrelevant_parameters():
     assert abs(smmm["x"] - 0.3) < 0.05 and abs(math.log10(smmm["wd"]) + 5) < 0.25
     assert abs(mean - 1.0) < 0.05
 
+    # the same through the report of a search directory
+    out = tmp_path / "search"
+    search = SearchConfig(name="known-optimum", space=specs)
+    search.trial.runner, search.report.restarts = "synthetic", 4
+    save_config(search, out / "search_config.yaml")
+    trials = [{"trial_id": f"t{i}", "status": "TERMINATED", "score": float(y), "stopped_early": False,
+               "params": p} for i, (p, y) in enumerate(zip(points, scores))]
+    (out / "trials.json").write_text(json.dumps(trials))
+    summary = write_report(out)
+    rows = list(csv.DictReader(open(out / "report" / "table.csv")))
+    assert [r["parameter"] for r in rows] == space.names
+    scale = {r["parameter"]: float(r["scale"]) for r in rows}
+    assert min(scale["n"], scale["h"], scale["lam"]) > 10 * max(scale["x"], scale["wd"])
+    assert abs(float(rows[0]["smmm"]) - 0.3) < 0.05 and abs(math.log10(float(rows[1]["smmm"])) + 5) < 0.25
+    assert summary["best_trial"] == f"t{int(np.argmax(scores))}"
+    table = (out / "report" / "table.md").read_text()
+    assert "| loss | x | uni | 0.4–0.5 | 0–1 |" in table and "$\\lambda_r$" in table
+    assert (out / "report" / "pd_1d.png").stat().st_size > 10_000 and (out / "report" / "pd_2d.png").is_file()
+
 
 # ------------------------------------------------------------------ searches on Ray
 
 
 def read_trials(out: Path) -> list[dict]:
     return json.loads((out / "trials.json").read_text())
+
+
+def read_results(out: Path) -> list[dict]:
+    """Every report, as the driver recorded it (OUT/results.jsonl)."""
+    from astrofeat.tune.results import read_jsonl
+
+    return read_jsonl(out / "results.jsonl")
 
 
 def test_small_search_with_failures_writes_table_and_plots(tmp_path, ray_root):
@@ -333,7 +366,7 @@ def test_small_search_with_failures_writes_table_and_plots(tmp_path, ray_root):
     assert "synthetic failure at step 5" in failed["error"]
     # the trial that failed once was retried from its step-4 checkpoint and finished; the other one
     # was tried 1 + max_failures = 2 times
-    rows = [json.loads(line) for t in trials for line in (out / "ray" / t["dir"] / "result.json").read_text().splitlines()]
+    rows = read_results(out)
     retried = {r["trial_id"] for r in rows if r["resumed_from_step"] == 4}
     assert len(retried) == 1 and failed["trial_id"] not in retried
     assert next(t for t in trials if t["trial_id"] in retried)["last_step"] >= 6
@@ -364,7 +397,7 @@ def test_small_search_with_failures_writes_table_and_plots(tmp_path, ray_root):
 
 
 def reported_steps(out: Path, trial_id: str) -> dict[int, tuple]:
-    rows = [json.loads(line) for line in (out / "ray" / trial_id / "result.json").read_text().splitlines()]
+    rows = [r for r in read_results(out) if r["trial_id"] == trial_id]
     return {r["step"]: (r["score"], r["objective"], r["pid"]) for r in rows}
 
 
@@ -417,7 +450,7 @@ def test_small_search_trains_astrofeat_models(tmp_path, ray_root):
     assert len(trials) == 9 and all(t["status"] == "TERMINATED" for t in trials), [t["error"] for t in trials]
     assert all(t["last_step"] in (2, 6) for t in trials) and any(t["last_step"] == 6 for t in trials)
     for t in trials:  # the score is the trial's best validation M-Score
-        rows = [json.loads(line) for line in (tmp_path / "out" / "ray" / t["dir"] / "result.json").read_text().splitlines()]
+        rows = [r for r in read_results(tmp_path / "out") if r["trial_id"] == t["trial_id"]]
         assert t["score"] == max(r["m_score"] for r in rows) and 0 <= t["score"] <= 1
         assert {r["step"] for r in rows} <= {2, 4, 6}
     assert (tmp_path / "out" / "report" / "table.md").is_file() and (tmp_path / "out" / "report" / "pd_1d.png").is_file()
@@ -451,8 +484,8 @@ def test_killed_driver_resumes_without_rerunning_finished_trials(tmp_path, ray_r
     try:
         def progress():
             done = json.loads((out / "finished_trials.json").read_text()) if (out / "finished_trials.json").is_file() else {}
-            running = [d for d in (out / "ray").glob("*/result.json") if d.parent.name not in done] if done else []
-            return done if len(done) >= 2 and any(r.stat().st_size for r in running) else None
+            reported = {r["trial_id"] for r in read_results(out)}
+            return done if len(done) >= 2 and reported - set(done) else None
         _poll(progress, 180, "two finished trials and one running with a checkpoint")
         driver.send_signal(signal.SIGKILL)
         driver.wait(30)

@@ -364,7 +364,9 @@ def _find(rows: list[dict], threads: int, family: str, kind: str | None = None, 
 
 
 def acceptance_checks(rows: list[dict]) -> list[dict]:
-    """The issue's three checks, from rows of one run (1-thread rows; families lafe, hafe-r2d2, rootsift)."""
+    """The issue's three checks, from rows of one run: LAFE ONNX (1 thread) no slower than RootSIFT
+    (1 thread), LAFE >= 20x faster than HAFE-R2D2 (1 thread, same runtime), and every LAFE ONNX Runtime
+    process below 400 MB (torch processes are listed in the table, not checked: torch alone is ~300 MB)."""
     checks = []
     sift = _find(rows, 1, "rootsift", "baseline")
     for prec in ("fp32", "int8"):
@@ -387,10 +389,10 @@ def acceptance_checks(rows: list[dict]) -> list[dict]:
         ratio = hafe_torch["total_s"] / lafe_onnx["total_s"]
         checks.append({"check": f"LAFE ONNX at least {SPEEDUP_TARGET:.0f}x faster than HAFE-R2D2 torch (1 thread)",
                        "value": f"{ratio:.1f}x", "passed": ratio >= SPEEDUP_TARGET})
-    for r in rows:
-        if r["family"] == "lafe":
-            checks.append({"check": f"peak resident memory of the {r['method']} process ({r['threads']} threads) "
-                                    f"below {MEMORY_LIMIT_MB:.0f} MB",
+    for r in rows:  # the deployed path, as in the paper: LAFE through ONNX Runtime
+        if r["family"] == "lafe" and r["kind"] == "onnx":
+            checks.append({"check": f"peak resident memory of the {r['method']} process ({r['threads']} "
+                                    f"thread{'s' if r['threads'] > 1 else ''}) below {MEMORY_LIMIT_MB:.0f} MB",
                            "value": f"{r['peak_rss_mb']:.0f} MB", "passed": r["peak_rss_mb"] < MEMORY_LIMIT_MB})
     return checks
 

@@ -30,7 +30,7 @@ def is_image_file(path: Path) -> bool:
 
 def _name(path: Path, root: Path) -> str:
     try:
-        rel = Path(os.path.relpath(path, root))
+        rel = Path(os.path.relpath(path.resolve(), root.resolve()))
     except ValueError:  # different drives (Windows)
         rel = Path(path.name)
     if rel.parts and rel.parts[0] == "..":
@@ -43,10 +43,12 @@ def _folder(folder: Path) -> list[Path]:
                   not any(part.startswith(".") for part in p.relative_to(folder).parts))
 
 
-def _list_file(list_path: Path) -> list[Path]:
+def _list_file(list_path: Path) -> tuple[list[Path], Path]:
+    """The paths of a list file and the root their names are relative to: the list's folder, or,
+    when some entries are absolute paths outside it, the deepest folder holding every entry."""
     base = list_path.parent
     out = []
-    for i, line in enumerate(list_path.read_text(encoding="utf-8").splitlines(), start=1):
+    for line in list_path.read_text(encoding="utf-8").splitlines():
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -54,7 +56,10 @@ def _list_file(list_path: Path) -> list[Path]:
         out.append(p if p.is_absolute() else base / p)
     if not out:
         raise ValueError(f"{list_path}: the image list is empty")
-    return out
+    absolute = [p.resolve() for p in out]
+    if not all(p.is_relative_to(base.resolve()) for p in absolute):
+        return out, Path(os.path.commonpath([str(p.parent) for p in absolute]))
+    return out, base
 
 
 def _glob_root(pattern: str) -> Path:
@@ -70,7 +75,9 @@ def collect_images(inputs: Sequence[str | Path], root: str | Path | None = None)
     """The images named by ``inputs``, in order, each once.
 
     An input is a folder (every image file below it, recursively, hidden folders skipped), a ``.txt``
-    list (one path per line, relative to the list's folder; ``#`` comments), a glob pattern
+    list (one path per line, relative to the list's folder or absolute; ``#`` comments; names are
+    relative to the list's folder, or to the deepest folder holding every entry when some lie
+    outside it), a glob pattern
     (``'renders/**/*.png'``) or one image file. Names are relative to ``root`` when given, else to
     the input's own root. Raises ``ValueError`` for an input that matches nothing, and for two
     different files that would get the same name.
@@ -86,7 +93,7 @@ def collect_images(inputs: Sequence[str | Path], root: str | Path | None = None)
         if path.is_dir():
             files, base = _folder(path), path
         elif path.is_file() and path.suffix.lower() == ".txt":
-            files, base = _list_file(path), path.parent
+            files, base = _list_file(path)
         elif path.is_file():
             files, base = [path], path.parent
         elif GLOB_CHARS & set(text):

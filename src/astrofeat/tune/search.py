@@ -19,7 +19,7 @@
   trials are kept as they are, unfinished ones continue from their latest checkpoints, and the
   searcher continues from its saved state. A trial that had finished when the driver died but was
   not yet marked so in Ray's snapshot is recognised from ``OUT/finished_trials.json`` (written by the
-  driver the moment a trial ends) and not trained again.
+  driver the moment a trial ends) and not trained again; it only reports its last result once more.
 """
 from __future__ import annotations
 
@@ -39,12 +39,12 @@ from astrofeat.config import ConfigError, save_config
 from astrofeat.io import atomic_write_text
 from astrofeat.tune.config import (CONFIG_FILE, RaySection, ResourcesSection, SearchConfig, load_search_config,
                                    search_config_dict)
-from astrofeat.tune.results import EXPERIMENT, write_results
+from astrofeat.tune.results import (EXPERIMENT, FINISHED_FILE, POINTS_FILE, RAY_KEYS, RESULTS_FILE, read_json,
+                                    write_results)
 
 log = logging.getLogger(__name__)
 
 INFO_FILE = "search_info.json"
-FINISHED_FILE = "finished_trials.json"
 #: sections that may differ between a search and its resumption
 RESUMABLE = ("ray.", "report.")
 # Unix socket paths are limited to 107 bytes; Ray puts ~61 more characters below its temp dir
@@ -130,30 +130,43 @@ def _trial_dirname(trial) -> str:
     return trial.trial_id
 
 
-def _finished(out: Path) -> dict[str, str]:
-    p = out / FINISHED_FILE
-    try:
-        return json.loads(p.read_text()) if p.is_file() else {}
-    except json.JSONDecodeError:
-        return {}
+def _finished(out: Path) -> dict[str, dict]:
+    return read_json(out / FINISHED_FILE, {})
 
 
 class ResultsCallback(Callback):
-    """Rewrites the trial tables and the finished-trial list the moment a trial ends (driver side)."""
+    """The driver's own record of the search, written the moment things happen (Ray's trial folders
+    under ``OUT/ray`` are synced copies that can lag): each trial's point when it starts, every result
+    as it arrives, each trial's status and error when it ends; the trial tables are rewritten then."""
 
     def __init__(self, out: str, search: dict):
         self.out, self.search = str(out), search
 
+    def on_trial_start(self, iteration, trials, trial, **info):
+        out = Path(self.out)
+        points = read_json(out / POINTS_FILE, {})
+        if trial.trial_id not in points:
+            points[trial.trial_id] = dict(trial.config)
+            atomic_write_text(out / POINTS_FILE, json.dumps(points, indent=1, default=str))
+
+    def on_trial_result(self, iteration, trials, trial, result, **info):
+        row = {"trial_id": trial.trial_id, **{k: v for k, v in result.items() if k not in RAY_KEYS}}
+        with open(Path(self.out) / RESULTS_FILE, "a") as f:
+            f.write(json.dumps(row, default=str) + "\n")
+            f.flush()
+
     def _ended(self, trials, trial, status: str) -> None:
         out = Path(self.out)
+        error = None
+        if status == "ERROR" and trial.error_file and Path(trial.error_file).is_file():
+            lines = Path(trial.error_file).read_text().strip().splitlines()
+            error = lines[-1][:300] if lines else "error"
         done = _finished(out)
-        done[trial.trial_id] = status
+        done[trial.trial_id] = {"status": status, "error": error}
         atomic_write_text(out / FINISHED_FILE, json.dumps(done, indent=1))
-        statuses = {t.trial_id: t.status for t in trials}
-        statuses.update(done)
         try:
             cfg = load_search_config(None, base=self.search)
-            write_results(out, cfg.search_space(), cfg.asha.r_max, statuses)
+            write_results(out, cfg.search_space(), cfg.asha.r_max, {t.trial_id: t.status for t in trials})
         except Exception as e:  # the tables are rebuilt at the end; never stop the search for them
             log.warning("could not update the trial tables: %s", e)
 
@@ -171,7 +184,8 @@ def run_trial_entry(config: dict, search: dict, out: str) -> None:
 
     from astrofeat.tune.trial import run_trial
 
-    run_trial(config, search, finished=_finished(Path(out)).get(tune.get_context().get_trial_id()))
+    ended = _finished(Path(out)).get(tune.get_context().get_trial_id()) or {}
+    run_trial(config, search, finished=ended.get("status"))
 
 
 def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
@@ -283,7 +297,7 @@ def run_search(cfg: SearchConfig | None, out: str | Path, resume: bool = False) 
                     callbacks=[ResultsCallback(str(out), search)]))
         tuner.fit()
     # statuses as the driver saw trials end; a trial missing there did not finish (Ctrl-C, SIGTERM)
-    trials = write_results(out, space, a.r_max, _finished(out))
+    trials = write_results(out, space, a.r_max)
     if cfg.report.enabled and any(t["score"] is not None for t in trials):
         from astrofeat.tune.report import write_report
 
