@@ -8,7 +8,7 @@ name: lafe
 model:
   name: lafe
   config:
-    backbone: mn3-large
+    backbone: mn3
     desc_se: false
 loss:
   name: distill
