@@ -104,9 +104,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_deploy"))
     ap.add_argument("--size", type=int, default=512)
-    ap.add_argument("--count", type=int, default=12)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--time-limit", type=float, default=60.0)
+    ap.add_argument("--count", type=int, default=8)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--time-limit", type=float, default=30.0)
     ap.add_argument("--exporter", default="dynamo")
     ap.add_argument("--images", default=None, help="bench images (default: Moon-texture tiles)")
     ap.add_argument("--methods", default=None, help="comma-separated, as `astrofeat bench --methods`")
@@ -127,7 +127,7 @@ def main() -> None:
     bench_s = time.perf_counter() - t0
     procs_after = busiest_processes()
     lines = ["# Deployment benchmark", "",
-             f"Produced by `python benchmarks/bench_deploy.py{' --extract ' + str(args.extract) if args.extract else ''}` "
+             f"Produced by `python benchmarks/bench_deploy.py {' '.join(sys.argv[1:])}` "
              f"({time.strftime('%Y-%m-%d %H:%M')}); the bench took {bench_s / 60:.1f} min. Weights: "
              "randomly initialised networks (no shipped weights yet); cost does not depend on the weights.", "",
              "### Load on the machine", "",

@@ -29,7 +29,8 @@ space:
   - {name: lambda_p, label: '$\lambda_p$', group: data, key: data.augment.projection, type: uni, initial: [0.45, 0.55], range: [0.2, 0.9]}
   - {name: lambda_n, label: '$\lambda_n$', group: data, key: data.augment.noise, type: uni, initial: [0.08, 0.12], range: [0.0, 0.3]}
   # synth: also train on the synthetic pair set (sec. IV-C). `false` keeps the train config's datasets;
-  # `true` trains on the list below: set it to your datasets (paths relative to where you run astrofeat).
+  # `true` trains on the list below: set it to your datasets (paths relative to where you run astrofeat),
+  # or search without it: `astrofeat tune ... 'fixed={synth: false}'`.
   - name: synth
     label: synth
     group: data

@@ -358,17 +358,23 @@ def test_bench_measures_each_method_in_its_own_process(lafe, tmp_path: Path) -> 
 def test_bench_acceptance_checks() -> None:
     from astrofeat.deploy.bench import acceptance_checks
 
-    def row(family, kind, total, rss=150.0, precision="fp32"):
-        return {"family": family, "kind": kind, "precision": precision, "threads": 1, "total_s": total,
-                "budget": 262, "method": f"{family} {kind}", "peak_rss_mb": rss}
+    def row(family, kind, runs, cpu, rss=150.0, precision="fp32"):
+        return {"family": family, "kind": kind, "precision": precision, "threads": 1, "total_s": float(np.median(runs)),
+                "total_s_per_run": runs, "cpu_total_s": cpu, "budget": 262, "method": f"{family} {kind}",
+                "peak_rss_mb": rss}
 
-    rows = [row("lafe", "onnx", 0.05), row("lafe", "torch", 0.08, rss=420.0), row("hafe-r2d2", "torch", 2.0),
-            row("rootsift", "baseline", 0.06)]
-    checks = {c["check"].split(" (")[0]: c["passed"] for c in acceptance_checks(rows)}
-    assert checks["LAFE ONNX fp32"] is True
-    assert checks["LAFE at least 20x faster than HAFE-R2D2"] is True  # torch vs torch: 25x
-    assert checks["LAFE ONNX at least 20x faster than HAFE-R2D2 torch"] is True
-    rows.append(row("lafe", "onnx", 0.04, rss=450.0, precision="int8"))
+    # a load burst during LAFE's second run does not decide: the paired ratio is a median over runs
+    rows = [row("lafe", "onnx", [0.05, 0.30, 0.05], 0.045), row("rootsift", "baseline", [0.06, 0.07, 0.06], 0.055),
+            row("lafe", "torch", [0.08, 0.08, 0.08], 0.08, rss=420.0), row("hafe-r2d2", "torch", [2.0, 1.9, 2.1], 1.8)]
+    checks = {c["check"].split(" (")[0]: c for c in acceptance_checks(rows)}
+    assert checks["LAFE ONNX fp32"]["passed"]
+    assert checks["LAFE ONNX fp32"]["ratios"]["paired"] == pytest.approx(0.05 / 0.06)
+    assert checks["LAFE"]["passed"] is True  # torch vs torch: 25x paired, 22.5x CPU
+    lafe_ort = [c for c in acceptance_checks(rows) if c["check"].startswith("LAFE (ONNX Runtime)")][0]
+    assert lafe_ort["passed"] and lafe_ort["ratios"]["cpu"] == pytest.approx(40.0)
+    rows[1]["cpu_total_s"] = 0.04  # RootSIFT cheaper in CPU time: fails
+    assert not [c for c in acceptance_checks(rows) if c["check"].startswith("LAFE ONNX fp32")][0]["passed"]
+    rows.append(row("lafe", "onnx", [0.04], 0.04, rss=450.0, precision="int8"))
     mem = [c for c in acceptance_checks(rows) if "memory" in c["check"]]
     assert [c["passed"] for c in mem] == [True, False]  # ONNX Runtime processes only: fp32, int8
 

@@ -201,6 +201,24 @@ def test_shipped_spaces_are_the_papers_tables(name):
         load_train_config(None, [f"model.name={model}", f"loss.name={loss}", "loss.config.no_such_key=1"])
 
 
+def test_shipped_searches_check_their_datasets_before_rendering(tmp_path):
+    """The shipped HAFE searches name placeholder datasets for synth=true: the driver's check stops at
+    once with a clear message (before rendering the train config's world) and says how to go on."""
+    from astrofeat.tune.trainable import TrainRunner
+
+    cfg = load_search_config(CONFIGS / "search_hafe_r2d2.yaml")
+    with pytest.raises(ConfigError, match=r"'synth' = true .*fixed=\{synth"):
+        TrainRunner.from_search_config(cfg).prepare(cfg.search_space(), tmp_path / "out", 1500, 24000)
+    assert not (tmp_path / "out").exists()
+    bad = load_search_config(CONFIGS / "search_hafe_r2d2.yaml", ["fixed={synth: false}", "trial.overrides=[data.bogus=1]"])
+    with pytest.raises(ConfigError, match="trial.overrides.*bogus"):
+        TrainRunner.from_search_config(bad).prepare(bad.search_space(), tmp_path / "out", 1500, 24000)
+    wrong = load_search_config(CONFIGS / "search_hafe_r2d2.yaml", ["fixed={synth: false}"])
+    wrong.space[1].key = "loss.config.betta"
+    with pytest.raises(ConfigError, match="parameter 'beta'.*betta"):
+        TrainRunner.from_search_config(wrong).prepare(wrong.search_space(), tmp_path / "out", 1500, 24000)
+
+
 def test_space_sampling_normalisation_and_overrides():
     space = SearchSpace([ParameterSpec(**p) for p in SMALL_SPACE])
     pts = space.initial_points(50, seed=3)
@@ -251,6 +269,14 @@ def test_bad_search_settings_are_clear_errors(tmp_path):
         load_search_config(tmp_path / "d.yaml")
     with pytest.raises(ConfigError, match="train_config"):
         load_search_config(path, ["trial.runner=astrofeat_train"])
+    # a fixed parameter leaves the search and is set in every trial
+    cfg = load_search_config(path, ["fixed={h: 12, synth: true}"])
+    assert cfg.search_space().names == ["x", "wd", "n"] and cfg.fixed == {"h": 12, "synth": True}
+    assert cfg.fixed_overrides() == ["loss.config.h=12", "data.homography_pairs=true"]
+    with pytest.raises(ConfigError, match="fixed.h"):
+        load_search_config(path, ["fixed={h: 7}"])
+    with pytest.raises(ConfigError, match="not a parameter"):
+        load_search_config(path, ["fixed={zz: 1}"])
 
 
 def test_asha_rungs_match_ray():

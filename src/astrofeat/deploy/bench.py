@@ -41,7 +41,8 @@ import numpy as np
 
 STAGES = ("load", "resize", "inference", "sparse", "save")
 BACKENDS = ("torch", "onnx", "int8")
-DEFAULT_METHODS = ("lafe:torch", "lafe:onnx", "lafe:int8", "hafe-r2d2:torch", "rootsift")
+# compared methods sit next to each other, so each run measures them minutes apart at most
+DEFAULT_METHODS = ("lafe:onnx", "rootsift", "lafe:int8", "lafe:torch", "hafe-r2d2:torch")
 PAPER_SPLIT = {"load": 6.4, "resize": 2.3, "inference": 84.1, "sparse": 6.1, "save": 0.4}  # sec. V-C, %
 MEMORY_LIMIT_MB = 400.0  # the paper's LAFE process stayed below this
 SPEEDUP_TARGET = 20.0  # LAFE vs HAFE-R2D2 (the paper measured 40x on the Cortex-A53)
@@ -53,10 +54,10 @@ class BenchConfig:
     threads: tuple = (1, "all")
     methods: tuple = DEFAULT_METHODS
     images: str | None = None  # image source (dataset, folder, list, glob); None: Moon-texture tiles
-    count: int = 12  # images per measurement (the first is the warm-up)
+    count: int = 8  # images per measurement (the first is the warm-up)
     source_size: int = 1024  # side of the generated tiles on disk (the paper resized 1024^2 frames)
-    repeats: int = 3
-    time_limit_s: float = 60.0  # per measurement: stop after this much timed work (at least 2 images)
+    repeats: int = 5
+    time_limit_s: float = 30.0  # per measurement: stop after this much timed work (at least 2 images)
     threshold: float = 0.0
     density: float = 0.001
     exporter: str = "dynamo"
@@ -197,12 +198,26 @@ def _network_checkpoint(name: str, work: Path, echo) -> tuple[str, str, str]:
     return str(path), "random init (untrained)", name
 
 
+def _export_is_current(path: Path, ckpt: str, exporter: str) -> bool:
+    """Whether ``path`` (left by an earlier bench in this folder) was exported from these weights."""
+    if not path.is_file():
+        return False
+    import onnx
+
+    from astrofeat.deploy.onnx_runtime import META_PREFIX
+    from astrofeat.models.registry import read_checkpoint_meta
+
+    meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+    return (meta.get(META_PREFIX + "weights_sha256") == read_checkpoint_meta(ckpt).get("weights_sha256")
+            and meta.get(META_PREFIX + "exporter") == exporter)
+
+
 def _export(ckpt: str, out: Path, backend: str, cfg: BenchConfig, images: list[Path], echo) -> str:
     """fp32 export of checkpoint ``ckpt``; for int8, quantisation of that fp32 file (exported once)."""
     from astrofeat.deploy.export import export_model, quantize_onnx
 
     fp32 = out.with_name(out.name.replace("-int8.onnx", "-onnx.onnx"))
-    if not fp32.is_file():
+    if not _export_is_current(fp32, ckpt, cfg.exporter):
         echo(f"bench: exporting {ckpt} to {fp32.name} ({cfg.exporter} exporter)")
         export_model(ckpt, fp32, exporter=cfg.exporter)
     if backend == "int8":
@@ -277,34 +292,40 @@ def run_worker(job: dict) -> dict:
     dense = job["kind"] != "baseline"
     rss_init = _peak_rss_mb()[0]
     init_s = time.perf_counter() - t_init
-    rows, counts = [], []
+    rows, cpu_rows, counts = [], [], []
     spent = 0.0
     with AtomicFeatureFile(job["features"], ex.config(), overwrite=True) as ff:
         for i, path in enumerate(job["images"]):
-            t = [time.perf_counter()]
+            t, c = [time.perf_counter()], [time.process_time()]
+
+            def tick() -> None:
+                t.append(time.perf_counter())
+                c.append(time.process_time())
+
             raw = read_image(path)
-            t.append(time.perf_counter())
+            tick()
             img = resize_image(as_float_image(raw), size, size)
-            t.append(time.perf_counter())
+            tick()
             if dense:
                 maps = ex.dense_maps(img)
-                t.append(time.perf_counter())
+                tick()
                 feats = sparse_from_levels([maps], [level], ex.stride, n, ex.cfg, (size, size))
             else:
                 feats = ex.extract(img)
-                t.append(time.perf_counter())
-            t.append(time.perf_counter())
+                tick()
+            tick()
             ff.write(Path(path).name, feats)
-            t.append(time.perf_counter())
+            tick()
             if i == 0:  # warm-up: first-run allocations, lazy initialisation
                 continue
             rows.append(np.diff(t).tolist())
+            cpu_rows.append(np.diff(c).tolist())
             counts.append(len(feats))
             spent += t[-1] - t[0]
             if spent > job["time_limit_s"] and len(rows) >= 2:
                 break
     vmhwm, maxrss = _peak_rss_mb()
-    return {"times": rows, "features": counts, "init_s": init_s, "peak_rss_mb": vmhwm, "ru_maxrss_mb": maxrss,
+    return {"times": rows, "cpu_times": cpu_rows, "features": counts, "init_s": init_s, "peak_rss_mb": vmhwm, "ru_maxrss_mb": maxrss,
             "rss_after_init_mb": rss_init, "torch_imported": "torch" in sys.modules,
             "loadavg_start": load0, "loadavg_end": os.getloadavg()[0], "budget": n}
 
@@ -337,14 +358,16 @@ class BenchResult:
 
 
 def _summarise(method: Method, threads: int, runs: list[dict]) -> dict:
-    times = np.array([r for run in runs for r in run["times"]], np.float64)  # (images, 5)
-    per_run = [float(np.median(np.sum(run["times"], axis=1))) for run in runs if run["times"]]
-    med = {s: float(np.median(times[:, i])) for i, s in enumerate(STAGES)}
-    total = float(np.median(times.sum(axis=1)))
+    times = np.array([r for run in runs for r in run["times"]], np.float64)  # (images, 5) wall seconds
+    cpu = np.array([r for run in runs for r in run["cpu_times"]], np.float64)  # (images, 5) process CPU seconds
+    per_run = [float(np.median(np.sum(run["times"], axis=1))) for run in runs]
     return {"method": method.label, "family": method.family, "kind": method.kind, "precision": method.precision,
             "weights": method.weights, "threads": threads, "images_timed": int(len(times)), "runs": len(runs),
-            "total_s": total, "total_s_per_run": per_run, "stages_s": med,
+            "total_s": float(np.median(times.sum(axis=1))), "total_s_per_run": per_run,
+            "stages_s": {s: float(np.median(times[:, i])) for i, s in enumerate(STAGES)},
             "stages_pct": {s: 100.0 * float(times[:, i].sum() / times.sum()) for i, s in enumerate(STAGES)},
+            "cpu_total_s": float(np.median(cpu.sum(axis=1))),
+            "cpu_stages_s": {s: float(np.median(cpu[:, i])) for i, s in enumerate(STAGES)},
             "features": float(np.median([c for run in runs for c in run["features"]])),
             "budget": runs[0]["budget"],
             "peak_rss_mb": float(max(r["peak_rss_mb"] for r in runs)),
@@ -363,32 +386,45 @@ def _find(rows: list[dict], threads: int, family: str, kind: str | None = None, 
     return None
 
 
+def _ratios(a: dict, b: dict) -> dict:
+    """a's cost over b's: pooled medians (wall), the median over runs of each run's ratio (the two
+    measured minutes apart, so a shared machine's load changes cancel) and process CPU time."""
+    paired = [x / y for x, y in zip(a["total_s_per_run"], b["total_s_per_run"]) if y > 0]
+    return {"pooled": a["total_s"] / b["total_s"], "paired": float(np.median(paired)) if paired else float("nan"),
+            "cpu": a["cpu_total_s"] / b["cpu_total_s"]}
+
+
 def acceptance_checks(rows: list[dict]) -> list[dict]:
     """The issue's three checks, from rows of one run: LAFE ONNX (1 thread) no slower than RootSIFT
-    (1 thread), LAFE >= 20x faster than HAFE-R2D2 (1 thread, same runtime), and every LAFE ONNX Runtime
-    process below 400 MB (torch processes are listed in the table, not checked: torch alone is ~300 MB)."""
+    (1 thread), LAFE >= 20x faster than HAFE-R2D2 (1 thread), and every LAFE ONNX Runtime process below
+    400 MB (torch processes are in the table, not checked: torch alone is ~300 MB).
+
+    Time checks pass when both the median of the per-run wall-time ratios and the process-CPU-time
+    ratio meet the target (on an idle machine wall and CPU time of a 1-thread process agree; on a shared
+    one the CPU time leaves out the time spent waiting for a core). The pooled ratio is shown too.
+    """
     checks = []
     sift = _find(rows, 1, "rootsift", "baseline")
     for prec in ("fp32", "int8"):
         lafe = _find(rows, 1, "lafe", "onnx", prec)
         if lafe and sift:
+            r = _ratios(lafe, sift)
             checks.append({"check": f"LAFE ONNX {prec} (1 thread) takes no more than RootSIFT (1 thread), "
                                     f"same budget N = {sift['budget']}",
-                           "value": f"{1000 * lafe['total_s']:.0f} ms vs {1000 * sift['total_s']:.0f} ms "
-                                    f"({lafe['total_s'] / sift['total_s']:.2f}x)",
-                           "passed": lafe["total_s"] <= sift["total_s"]})
-    for kind in ("onnx", "torch"):
-        lafe, hafe = _find(rows, 1, "lafe", kind), _find(rows, 1, "hafe-r2d2", kind)
+                           "value": f"{1000 * lafe['total_s']:.0f} vs {1000 * sift['total_s']:.0f} ms wall, "
+                                    f"{1000 * lafe['cpu_total_s']:.0f} vs {1000 * sift['cpu_total_s']:.0f} ms CPU; "
+                                    f"ratio {r['paired']:.2f} paired, {r['cpu']:.2f} CPU ({r['pooled']:.2f} pooled)",
+                           "passed": r["paired"] <= 1.0 and r["cpu"] <= 1.0, "ratios": r})
+    hafe = _find(rows, 1, "hafe-r2d2", "torch")
+    for kind in ("torch", "onnx"):
+        lafe = _find(rows, 1, "lafe", kind)
         if lafe and hafe:
-            ratio = hafe["total_s"] / lafe["total_s"]
-            checks.append({"check": f"LAFE at least {SPEEDUP_TARGET:.0f}x faster than HAFE-R2D2 ({kind}, 1 thread)",
-                           "value": f"{ratio:.1f}x ({1000 * lafe['total_s']:.0f} ms vs {hafe['total_s']:.2f} s)",
-                           "passed": ratio >= SPEEDUP_TARGET})
-    lafe_onnx, hafe_torch = _find(rows, 1, "lafe", "onnx"), _find(rows, 1, "hafe-r2d2", "torch")
-    if lafe_onnx and hafe_torch and not _find(rows, 1, "hafe-r2d2", "onnx"):
-        ratio = hafe_torch["total_s"] / lafe_onnx["total_s"]
-        checks.append({"check": f"LAFE ONNX at least {SPEEDUP_TARGET:.0f}x faster than HAFE-R2D2 torch (1 thread)",
-                       "value": f"{ratio:.1f}x", "passed": ratio >= SPEEDUP_TARGET})
+            r = _ratios(hafe, lafe)
+            checks.append({"check": f"LAFE ({'ONNX Runtime' if kind == 'onnx' else 'torch'}) at least "
+                                    f"{SPEEDUP_TARGET:.0f}x faster than HAFE-R2D2 (torch), 1 thread",
+                           "value": f"{1000 * lafe['total_s']:.0f} ms vs {hafe['total_s']:.2f} s wall; speed-up "
+                                    f"{r['paired']:.1f}x paired, {r['cpu']:.1f}x CPU ({r['pooled']:.1f}x pooled)",
+                           "passed": r["paired"] >= SPEEDUP_TARGET and r["cpu"] >= SPEEDUP_TARGET, "ratios": r})
     for r in rows:  # the deployed path, as in the paper: LAFE through ONNX Runtime
         if r["family"] == "lafe" and r["kind"] == "onnx":
             checks.append({"check": f"peak resident memory of the {r['method']} process ({r['threads']} "
@@ -469,19 +505,23 @@ def to_markdown(res: BenchResult) -> str:
              f"{m['onnxruntime']}, OpenCV {m['opencv']}" + (f", torch {m['torch']}" if "torch" in m else "") + ".",
              f"{len(s['images'])} images ("
              + (f"Moon-texture tiles {s['source_size']}^2" if s["image_source"] is None else f"from {s['image_source']}")
-             + f" on disk, the first a warm-up), {s['repeats']} round-robin runs per method in fresh processes, "
-             f"median per image over all timed images; budget N = round({s['density']} h w); detection threshold "
+             + f" on disk, the first a warm-up), {s['repeats']} round-robin runs per method in fresh processes "
+             f"(at most {s['time_limit_s']:.0f} s of timed work each); medians over all timed images; budget N = round({s['density']} h w); detection threshold "
              f"{s['threshold']}; graphs of NAME:onnx / NAME:int8 methods from the {s['exporter']} exporter.",
              "",
-             "| method | threads | per image (ms) | load | resize | inference | sparse | save | features | "
-             "peak RSS (MB) | runs' medians (ms) | weights |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
+             "Wall time per image (ms, median) and its stages; CPU = process CPU time per image (ms, median; "
+             "with 1 thread it leaves out time spent waiting for a core on a shared machine); each run's median "
+             "wall time; peak resident memory of the process.",
+             "",
+             "| method | threads | wall | load | resize | inference | sparse | save | CPU | runs' wall | features | "
+             "peak RSS (MB) | weights |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---|"]
     for r in res.rows:
         st = r["stages_s"]
         lines.append(f"| {r['method']} | {r['threads']} | **{1000 * r['total_s']:.1f}** | "
                      + " | ".join(f"{1000 * st[k]:.1f}" for k in STAGES)
-                     + f" | {r['features']:.0f} | {r['peak_rss_mb']:.0f} | "
-                     + ", ".join(f"{1000 * v:.0f}" for v in r["total_s_per_run"]) + f" | {r['weights']} |")
+                     + f" | {1000 * r['cpu_total_s']:.1f} | " + ", ".join(f"{1000 * v:.0f}" for v in r["total_s_per_run"])
+                     + f" | {r['features']:.0f} | {r['peak_rss_mb']:.0f} | {r['weights']} |")
     lines += ["", "Share of each stage in the total time (%), and the paper's LAFE on a Cortex-A53 (sec. V-C):", "",
               "| method | threads | " + " | ".join(STAGES) + " |", "|---|---:|" + "---:|" * len(STAGES)]
     for r in res.rows:

@@ -85,15 +85,15 @@ def bench_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="folder for bench.md, bench.json and the work files"),
     size: int = typer.Option(512, help="network input side, pixels (single scale)"),
     threads: str = typer.Option("1,all", help="thread counts, comma-separated; 'all' = every core"),
-    methods: str = typer.Option(",".join(("lafe:torch", "lafe:onnx", "lafe:int8", "hafe-r2d2:torch", "rootsift")),
+    methods: str = typer.Option("lafe:onnx,rootsift,lafe:int8,lafe:torch,hafe-r2d2:torch",
                                 help="comma-separated: NAME[:torch|:onnx|:int8] (shipped name or checkpoint), "
                                      "FILE.onnx, rootsift, sift, orb, akaze"),
     images: Optional[str] = typer.Option(None, help="image source (pair dataset, folder, list, glob); default: "
                                                     "tiles of the bundled Moon texture"),
-    count: int = typer.Option(12, help="images per measurement (the first is a warm-up)"),
+    count: int = typer.Option(8, help="images per measurement (the first is a warm-up)"),
     source_size: int = typer.Option(1024, help="side of the generated tiles on disk"),
-    repeats: int = typer.Option(3, help="round-robin runs of every measurement"),
-    time_limit: float = typer.Option(60.0, help="seconds of timed work per measurement (at least 2 images)"),
+    repeats: int = typer.Option(5, help="round-robin runs of every measurement"),
+    time_limit: float = typer.Option(30.0, help="seconds of timed work per measurement (at least 2 images)"),
     threshold: float = typer.Option(0.0, help="detection threshold (0: every method returns the full budget)"),
     exporter: str = typer.Option("dynamo", help="exporter for :onnx / :int8 methods: dynamo or torchscript"),
 ) -> None:

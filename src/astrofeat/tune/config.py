@@ -128,12 +128,15 @@ class ReportSection:
 @dataclass
 class SearchConfig:
     """One hyperparameter search (Tables 4-6): ``trials`` trials (paper: 243) over ``space``; a
-    failing trial is retried ``max_failures`` times and never ends the search."""
+    failing trial is retried ``max_failures`` times and never ends the search. fixed: parameter ->
+    value for parameters of ``space`` taken out of the search and set so in every trial (e.g.
+    ``fixed={synth: false}`` on the command line)."""
 
     name: str = "search"
     trials: int = 243
     max_failures: int = 2
     space: List[ParameterSpec] = field(default_factory=list)
+    fixed: Any = None  # a mapping; typed Any so YAML / overrides may add keys (OmegaConf struct mode)
     asha: AshaSection = field(default_factory=AshaSection)
     searcher: SearcherSection = field(default_factory=SearcherSection)
     resources: ResourcesSection = field(default_factory=ResourcesSection)
@@ -142,11 +145,30 @@ class SearchConfig:
     report: ReportSection = field(default_factory=ReportSection)
 
     def search_space(self) -> SearchSpace:
-        return SearchSpace(self.space)
+        """The searched parameters (``space`` without the ``fixed`` ones)."""
+        return SearchSpace([p for p in self.space if p.name not in (self.fixed or {})])
+
+    def fixed_overrides(self) -> list[str]:
+        """Train-config overrides of the ``fixed`` parameters (applied to every trial)."""
+        full = SearchSpace(self.space)
+        return [o for name, value in (self.fixed or {}).items() for o in full[name].overrides(value)]
 
     def check(self, where: str = "search config") -> "SearchConfig":
         """Raise ``ValueError`` naming ``where`` and the key for any inconsistent value."""
-        space = SearchSpace(self.space, where=f"{where}: space")
+        full = SearchSpace(self.space, where=f"{where}: space")
+        if self.fixed is None:
+            self.fixed = {}
+        if not isinstance(self.fixed, Mapping):
+            raise ValueError(f"{where}: fixed must map parameter names to values, got {self.fixed!r}")
+        self.fixed = dict(self.fixed)
+        for name, value in self.fixed.items():
+            if name not in full.names:
+                raise ValueError(f"{where}: fixed.{name} is not a parameter of the space ({full.names})")
+            try:
+                self.fixed[name] = full[name].coerce(value)
+            except ValueError as e:
+                raise ValueError(f"{where}: fixed.{name}: {e}") from None
+        space = SearchSpace([p for p in self.space if p.name not in self.fixed], where=f"{where}: space")
         a = self.asha
         if a.eta < 2:
             raise ValueError(f"{where}: asha.eta must be >= 2, got {a.eta}")

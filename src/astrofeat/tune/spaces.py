@@ -40,7 +40,7 @@ class ParameterSpec:
     type: log, uni, int or cat. initial / range: see the module docstring.
     group: the table's group column (loss, opt, data, model). label: how the paper writes the name.
     choice_overrides: for ``cat`` only, ``{str(choice): [dot-list overrides]}`` applied instead of
-        ``key=choice`` when that choice is drawn.
+        ``key=choice`` when that choice is drawn (entries for choices not in ``range`` are ignored).
     """
 
     name: str = ""
@@ -108,12 +108,11 @@ class ParameterSpec:
             if _choice_id(c) not in ids:
                 raise ValueError(f"{at}: initial choice {c!r} is not in range {choices}")
         if self.choice_overrides:
+            # entries for choices left out of the range are ignored (a range narrowed by an override)
             names = {str(c).lower() if isinstance(c, bool) else str(c) for c in choices}
-            unknown = set(self.choice_overrides) - names
-            if unknown:
-                raise ValueError(f"{at}: choice_overrides names {sorted(unknown)}, not choices {choices}")
-            if not self.key and set(self.choice_overrides) != names:
-                raise ValueError(f"{at}: without a key every choice needs choice_overrides")
+            if not self.key and not names <= set(self.choice_overrides):
+                raise ValueError(f"{at}: without a key every choice needs choice_overrides; "
+                                 f"{sorted(names - set(self.choice_overrides))} have none")
         elif not self.key:
             raise ValueError(f"{at}: key (the train-config key it overrides) is missing")
 

@@ -55,7 +55,8 @@ class TrainRunner:
     @classmethod
     def from_search_config(cls, cfg) -> "TrainRunner":
         cpus = cfg.resources.cpus_per_trial
-        return cls(cfg.trial.train_config, cfg.trial.overrides, threads=int(cpus) if cpus >= 1 else 0,
+        return cls(cfg.trial.train_config, [*cfg.trial.overrides, *cfg.fixed_overrides()],
+                   threads=int(cpus) if cpus >= 1 else 0,
                    workdir=cfg.trial.workdir or None)
 
     def resolve(self, point_overrides: Sequence[str], report_every: int, max_steps: int, device: str | None = None):
@@ -73,6 +74,10 @@ class TrainRunner:
     def prepare(self, space: SearchSpace, out: Path, report_every: int, max_steps: int) -> list[str]:
         """Check the space against the train config; render a ``data.render`` world once into
         ``out/data``. Returns overrides to add to every trial (``data.datasets=[...]``)."""
+        try:
+            self.resolve([], report_every, max_steps)
+        except (ConfigError, ValueError) as e:
+            raise ConfigError(f"{self.train_config} with trial.overrides {self.overrides}: {e}") from None
         for point in probe_points(space):
             try:
                 self.resolve(space.overrides(point), report_every, max_steps)
@@ -85,6 +90,15 @@ class TrainRunner:
                                           f"(overrides {p.overrides(point[p.name])}) does not fit "
                                           f"{self.train_config}: {e}") from None
                 raise
+        # datasets a choice names must exist (checked before a world is rendered, which takes long)
+        for p in space:
+            for v in (p.choices if p.type == "cat" and p.choice_overrides else []):
+                c = self.resolve(p.overrides(v), report_every, max_steps)
+                missing = [d for d in [*c.data.datasets, *c.data.val_datasets] if not self._exists(d)]
+                if missing:
+                    raise ConfigError(f"search space parameter {p.name!r} = {format_value(v)} trains on datasets "
+                                      f"{missing}, which do not exist: set them in its choice_overrides, or take the "
+                                      f"parameter out of the search (override `fixed={{{p.name}: ...}}`)")
         extra: list[str] = []
         cfg = self.resolve([], report_every, max_steps)
         if not cfg.data.datasets and cfg.data.render is not None:
@@ -96,13 +110,6 @@ class TrainRunner:
             extra.append(f"data.datasets=[{root}]")
             self.overrides.extend(extra)
             cfg = self.resolve([], report_every, max_steps)
-        for p in space:
-            for v in (p.choices if p.type == "cat" else []):
-                c = self.resolve(p.overrides(v), report_every, max_steps)
-                missing = [d for d in [*c.data.datasets, *c.data.val_datasets] if not self._exists(d)]
-                if missing:
-                    raise ConfigError(f"search space parameter {p.name!r} = {format_value(v)}: datasets {missing} "
-                                      f"do not exist")
         missing = [d for d in [*cfg.data.datasets, *cfg.data.val_datasets] if not self._exists(d)]
         if missing:
             raise ConfigError(f"{self.train_config}: datasets {missing} do not exist")
