@@ -12,8 +12,9 @@ class CsvLog:
         self.path, self.fields = path, None
         if path.is_file():
             with open(path, newline="") as f:
-                rows = list(csv.DictReader(f))
-                self.fields = list(rows[0].keys()) if rows else None
+                reader = csv.DictReader(f)
+                rows = list(reader)
+                self.fields = list(reader.fieldnames) if reader.fieldnames else None
             if truncate_after_step is not None and rows:
                 # a killed run may have logged steps after its last checkpoint: drop them
                 kept = [r for r in rows if int(float(r.get("step", 0) or 0)) <= truncate_after_step]
