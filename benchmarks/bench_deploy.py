@@ -28,22 +28,39 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def busiest_processes(n: int = 6) -> list[str]:
-    """The n processes using the most CPU right now (ps), this one excluded."""
-    try:
-        out = subprocess.run(["ps", "-eo", "pid,pcpu,rss,args", "--sort=-pcpu"], capture_output=True, text=True,
-                             timeout=10).stdout.splitlines()[1:]
-    except (OSError, subprocess.SubprocessError):
-        return []
-    rows = []
-    for line in out:
-        pid, pcpu, rss, args = line.strip().split(None, 3)
-        if int(pid) == os.getpid() or args.startswith("ps -eo"):
+def _cpu_ticks() -> dict[int, tuple[int, str, int]]:
+    """pid -> (utime + stime clock ticks, command line, resident pages) of every user process."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
             continue
-        rows.append(f"{float(pcpu):5.1f} % CPU, {int(rss) / 1024:6.0f} MB: {args[:110]}")
-        if len(rows) == n:
-            break
-    return rows
+        try:
+            stat = (d / "stat").read_text()
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            continue
+        if not cmd:  # kernel threads
+            continue
+        fields = stat[stat.rfind(")") + 2:].split()
+        out[int(d.name)] = (int(fields[11]) + int(fields[12]), cmd, int(fields[21]))
+    return out
+
+
+def busiest_processes(n: int = 6, interval: float = 2.0, min_percent: float = 5.0) -> list[str]:
+    """The processes (other than this one) that used at least ``min_percent`` of a core over the
+    next ``interval`` seconds, busiest first."""
+    hz, page = os.sysconf("SC_CLK_TCK"), os.sysconf("SC_PAGE_SIZE")
+    a = _cpu_ticks()
+    time.sleep(interval)
+    b = _cpu_ticks()
+    rows = []
+    for pid, (ticks, cmd, rss) in b.items():
+        if pid == os.getpid() or pid not in a:
+            continue
+        pct = 100.0 * (ticks - a[pid][0]) / hz / interval
+        if pct >= min_percent:
+            rows.append((pct, f"{pct:5.0f} % of a core, {rss * page / 2 ** 20:6.0f} MB: {cmd[:100]}"))
+    return [r for _, r in sorted(rows, reverse=True)[:n]] or [f"(none above {min_percent:.0f} % of a core)"]
 
 
 def _count_groups(path: Path) -> tuple[int, list[str]]:
@@ -132,13 +149,14 @@ def main() -> None:
              "randomly initialised networks (no shipped weights yet); cost does not depend on the weights.", "",
              "### Load on the machine", "",
              f"Load average (1, 5, 15 min) before: {', '.join(f'{v:.1f}' for v in load_before)}; after: "
-             f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}, on {os.cpu_count()} cores. Busiest other processes "
-             "at the start:", ""]
+             f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}, on {os.cpu_count()} cores. Other processes using "
+             "at least 5 % of a core (sampled over 2 s) at the start:", ""]
     lines += [f"    {p}" for p in procs_before] + ["", "and at the end:", ""] + [f"    {p}" for p in procs_after]
     lines += ["", res.markdown]
     if args.extract:
         images = args.extract / "images" if (args.extract / "images").is_dir() else args.extract
-        model = next(Path(m["path"]) for m in res.settings["methods"] if m["kind"] == "onnx" and m["precision"] == "fp32")
+        model = next(Path(m["path"]) for m in res.settings["methods"]
+                     if m["kind"] == "onnx" and m["precision"] == "fp32")
         lines += extract_run(images, model, args.out / "features.h5")
     args.results.parent.mkdir(parents=True, exist_ok=True)
     args.results.write_text("\n".join(lines) + "\n")

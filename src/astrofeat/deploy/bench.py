@@ -180,7 +180,8 @@ def prepare_methods(cfg: BenchConfig, work: Path, images: list[Path], echo=print
 def _network_checkpoint(name: str, work: Path, echo) -> tuple[str, str, str]:
     import torch
 
-    from astrofeat.models.registry import ARCHITECTURES, META_FILE, build, load_checkpoint, save_checkpoint, shipped_path
+    from astrofeat.models.registry import (ARCHITECTURES, META_FILE, build, load_checkpoint, save_checkpoint,
+                                           shipped_path)
 
     if Path(name).exists():
         model = load_checkpoint(name)
@@ -325,7 +326,8 @@ def run_worker(job: dict) -> dict:
             if spent > job["time_limit_s"] and len(rows) >= 2:
                 break
     vmhwm, maxrss = _peak_rss_mb()
-    return {"times": rows, "cpu_times": cpu_rows, "features": counts, "init_s": init_s, "peak_rss_mb": vmhwm, "ru_maxrss_mb": maxrss,
+    return {"times": rows, "cpu_times": cpu_rows, "features": counts, "init_s": init_s, "peak_rss_mb": vmhwm,
+            "ru_maxrss_mb": maxrss,
             "rss_after_init_mb": rss_init, "torch_imported": "torch" in sys.modules,
             "loadavg_start": load0, "loadavg_end": os.getloadavg()[0], "budget": n}
 
@@ -504,9 +506,11 @@ def to_markdown(res: BenchResult) -> str:
              f"{m['loadavg_after'][0]:.1f} after (above the core count, other jobs competed for the CPU). ONNX Runtime "
              f"{m['onnxruntime']}, OpenCV {m['opencv']}" + (f", torch {m['torch']}" if "torch" in m else "") + ".",
              f"{len(s['images'])} images ("
-             + (f"Moon-texture tiles {s['source_size']}^2" if s["image_source"] is None else f"from {s['image_source']}")
+             + (f"Moon-texture tiles {s['source_size']}^2" if s["image_source"] is None
+                else f"from {s['image_source']}")
              + f" on disk, the first a warm-up), {s['repeats']} round-robin runs per method in fresh processes "
-             f"(at most {s['time_limit_s']:.0f} s of timed work each); medians over all timed images; budget N = round({s['density']} h w); detection threshold "
+             f"(at most {s['time_limit_s']:.0f} s of timed work each); medians over all timed images; "
+             f"budget N = round({s['density']} h w); detection threshold "
              f"{s['threshold']}; graphs of NAME:onnx / NAME:int8 methods from the {s['exporter']} exporter.",
              "",
              "Wall time per image (ms, median) and its stages; CPU = process CPU time per image (ms, median; "
@@ -520,7 +524,8 @@ def to_markdown(res: BenchResult) -> str:
         st = r["stages_s"]
         lines.append(f"| {r['method']} | {r['threads']} | **{1000 * r['total_s']:.1f}** | "
                      + " | ".join(f"{1000 * st[k]:.1f}" for k in STAGES)
-                     + f" | {1000 * r['cpu_total_s']:.1f} | " + ", ".join(f"{1000 * v:.0f}" for v in r["total_s_per_run"])
+                     + f" | {1000 * r['cpu_total_s']:.1f} | "
+                     + ", ".join(f"{1000 * v:.0f}" for v in r["total_s_per_run"])
                      + f" | {r['features']:.0f} | {r['peak_rss_mb']:.0f} | {r['weights']} |")
     lines += ["", "Share of each stage in the total time (%), and the paper's LAFE on a Cortex-A53 (sec. V-C):", "",
               "| method | threads | " + " | ".join(STAGES) + " |", "|---|---:|" + "---:|" * len(STAGES)]

@@ -42,7 +42,8 @@ def export_cmd(
         f = res.fidelity
         typer.echo(f"int8 vs fp32 on {f['images']} calibration images (medians): det max |diff| "
                    f"{f['det_max_abs']:.4f}, dense descriptor cosine {f['des_cosine']:.4f}, keypoints within "
-                   f"1.5 px {100 * f['keypoint_agreement']:.1f} %, their descriptor cosine {f['descriptor_cosine']:.4f}")
+                   f"1.5 px {100 * f['keypoint_agreement']:.1f} %, descriptor cosine at those "
+                   f"{f['descriptor_cosine']:.4f}")
 
 
 def extract_cmd(

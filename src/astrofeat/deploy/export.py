@@ -177,8 +177,8 @@ def quantize_onnx(fp32_path: str | Path, out: str | Path, calibration: str | Pat
     if fp32_path.resolve() == out.resolve():
         raise ValueError(f"--out {out}: must differ from the fp32 file")
     images = pick(image_source(calibration), calibration_images, seed)
-    meta = {p.key[len(META_PREFIX):]: p.value for p in onnx.load(str(fp32_path), load_external_data=False).metadata_props
-            if p.key.startswith(META_PREFIX)}
+    props = onnx.load(str(fp32_path), load_external_data=False).metadata_props
+    meta = {p.key[len(META_PREFIX):]: p.value for p in props if p.key.startswith(META_PREFIX)}
     if meta.get("precision", "fp32") != "fp32":
         raise ValueError(f"{fp32_path}: precision is {meta['precision']}, quantise an fp32 file")
     work = Path(tempfile.mkdtemp(prefix="astrofeat_quant_out_"))

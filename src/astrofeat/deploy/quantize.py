@@ -112,9 +112,10 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: Sequence[
             log.warning("quantisation pre-processing failed (%s); quantising the graph as exported", e)
             shutil.copyfile(fp32_path, pre)
         tmp_out = work / "int8.onnx"
-        # eq. (1)'s softplus chain stays float: its Exp / Log have no integer kernels anyway
-        keep_float = [n.name for n in onnx.load(str(pre), load_external_data=False).graph.node
-                      if n.name.startswith(REWRITE_PREFIX)]
+        # float: eq. (1)'s softplus chain (Exp / Log have no integer kernels anyway) and the two head
+        # convolutions, whose outputs would otherwise be rounded to 256 levels before NMS ranks them
+        graph = onnx.load(str(pre), load_external_data=False).graph
+        keep_float = [n.name for n in graph.node if n.name.startswith(REWRITE_PREFIX)] + head_convolutions(graph)
         quantize_static(str(pre), str(tmp_out), reader, quant_format=QuantFormat.QDQ, per_channel=per_channel,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=calibrate,
                         nodes_to_exclude=keep_float,
@@ -132,6 +133,25 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, images: Sequence[
             "calibration_method": method, "per_channel": per_channel,
             "quantize_nodes": sum(n.op_type == "QuantizeLinear" for n in graph.node),
             "fp32_bytes": fp32_path.stat().st_size, "int8_bytes": out_path.stat().st_size}
+
+
+def head_convolutions(graph, outputs: Sequence[str] = ("des", "det")) -> list[str]:
+    """Names of the last Conv node before each of ``outputs`` (walking producers back from the output)."""
+    producer = {o: n for n in graph.node for o in n.output}
+    found: list[str] = []
+    for out in outputs:
+        todo, seen = [out], set()
+        while todo:
+            t = todo.pop()
+            node = producer.get(t)
+            if node is None or node.name in seen:
+                continue
+            seen.add(node.name)
+            if node.op_type == "Conv":
+                found.append(node.name)
+                continue
+            todo.extend(node.input)
+    return list(dict.fromkeys(found))
 
 
 def _input_name(path: Path) -> str:

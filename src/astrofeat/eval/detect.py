@@ -17,7 +17,6 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from astrofeat.eval.config import DetectConfig
 from astrofeat.features import Features, as_float_image
@@ -121,8 +120,10 @@ def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, bor
     # ties of the smoothed map (a single-pixel peak smooths into a 3x3 plateau) go to the larger raw
     # detection; a plateau of both (a saturated map) would make every pixel a maximum, so of tied
     # neighbouring maxima only those without a tied maximum before them in raster order are kept
-    smooth = ndimage.uniform_filter(det.astype(np.float64), size=3, mode="nearest") + 1e-7 * det
-    # cv2.dilate is the same 3x3 maximum (replicated border = scipy's "nearest"), exactly, ~20x faster
+    # OpenCV's 3x3 box filter and maximum, borders replicated (scipy's mode="nearest"): the same filters,
+    # several times faster than scipy.ndimage; the box filter sums before it divides, so a saturated
+    # flat region (det = 1) stays exactly flat and yields one candidate (a running mean did not)
+    smooth = cv2.blur(det.astype(np.float64), (3, 3), borderType=cv2.BORDER_REPLICATE) + 1e-7 * det
     peaks = smooth == cv2.dilate(smooth, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
     tied = np.zeros_like(peaks)
     for dy, dx in ((-1, -1), (-1, 0), (-1, 1), (0, -1)):
