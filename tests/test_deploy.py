@@ -22,6 +22,7 @@ from astrofeat.deploy.export import export_model, write_metadata  # noqa: E402
 from astrofeat.deploy.feature_file import STAGING, AtomicFeatureFile  # noqa: E402
 from astrofeat.deploy.inputs import collect_images  # noqa: E402
 from astrofeat.deploy.onnx_runtime import META_PREFIX, OnnxExtractor  # noqa: E402
+from astrofeat.deploy.quantize import head_convolutions  # noqa: E402
 from astrofeat.eval.config import DetectConfig  # noqa: E402
 from astrofeat.eval.detect import DenseExtractor, resize_image  # noqa: E402
 from astrofeat.features import Features  # noqa: E402
@@ -161,9 +162,13 @@ def test_int8_export_is_calibrated_and_close_to_fp32(lafe, tmp_path: Path) -> No
     res = export_model(lafe["onnx"], out, int8=True, calibration=cal, calibration_images=8, calibration_size=96)
     assert res.precision == "int8" and res.quantization["calibration_images"] == 4
     assert len(res.quantization["calibration_skipped"]) == 1
-    ops = {n.op_type for n in onnx.load(str(out)).graph.node}
-    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
-    assert res.quantization["int8_bytes"] < 0.5 * res.quantization["fp32_bytes"]
+    graph = onnx.load(str(out)).graph
+    assert {"QuantizeLinear", "DequantizeLinear"} <= {n.op_type for n in graph.node}
+    heads = head_convolutions(graph)  # the head convolutions keep float weights
+    inits = {i.name for i in graph.initializer}
+    assert len(heads) == 2 and all(n.input[1] in inits for n in graph.node if n.name in heads)
+    assert not all(n.input[1] in inits for n in graph.node if n.op_type == "Conv")
+    assert res.quantization["int8_bytes"] < 0.6 * res.quantization["fp32_bytes"]
     ex = OnnxExtractor(out, SINGLE)
     assert ex.precision == "int8" and ex.config()["precision"] == "int8"
     assert res.fidelity["des_cosine"] > 0.95 and res.fidelity["det_max_abs"] < 0.05
