@@ -47,5 +47,5 @@ train:
   checkpoint_every: 250
 runtime:
   device: cpu
-  bf16: auto
+  bf16: off            # measured slower in bf16 on this CPU (dilated convs): benchmarks/results/train.md
   channels_last: true
