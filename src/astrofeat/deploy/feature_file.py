@@ -13,9 +13,8 @@ that says so and ``--overwrite`` starts again.
 """
 from __future__ import annotations
 
-import numpy as np
 
-from astrofeat.eval.cache import FeatureFile
+from astrofeat.eval.cache import FeatureFile, write_group
 from astrofeat.features import Features
 
 STAGING = ".staging"  # group names never start with '.' in hloc files (image paths do not either)
@@ -56,14 +55,7 @@ class AtomicFeatureFile(FeatureFile):
         if tmp in stage:
             del stage[tmp]
         g = stage.create_group(tmp)
-        g.create_dataset("keypoints", data=features.keypoints.astype(np.float32))
-        g.create_dataset("descriptors", data=features.descriptors.T.astype(np.float32))
-        g.create_dataset("scores", data=features.scores.astype(np.float32))
-        g.create_dataset("scales", data=features.scales.astype(np.float32))
-        g.create_dataset("image_size", data=np.array(features.image_size, np.int64))
-        for k, v in features.extra.items():
-            if isinstance(v, (str, int, float, bool)):
-                g.attrs[k] = v
+        write_group(g, features)
         self._h5.flush()  # the data is on disk before the name points at it
         if name in self._h5:
             del self._h5[name]

@@ -18,6 +18,19 @@ from astrofeat.features import Features
 FORMAT = "astrofeat-features-hloc-1"
 
 
+
+def write_group(g, features: Features) -> None:
+    """Fill the h5py group ``g`` with one image's features in hloc's layout: keypoints (N, 2),
+    descriptors (D, N), scores (N,), scales (N,), image_size (2,) = width, height; scalar extras as attrs."""
+    g.create_dataset("keypoints", data=features.keypoints.astype(np.float32))
+    g.create_dataset("descriptors", data=features.descriptors.T.astype(np.float32))
+    g.create_dataset("scores", data=features.scores.astype(np.float32))
+    g.create_dataset("scales", data=features.scales.astype(np.float32))
+    g.create_dataset("image_size", data=np.array(features.image_size, np.int64))
+    for k, v in features.extra.items():
+        if isinstance(v, (str, int, float, bool)):
+            g.attrs[k] = v
+
 class FeatureCacheError(ValueError):
     """A feature file made with another configuration, or unreadable."""
 
@@ -82,14 +95,7 @@ class FeatureFile:
         if name in self._h5:
             del self._h5[name]
         g = self._h5.create_group(name)
-        g.create_dataset("keypoints", data=features.keypoints.astype(np.float32))
-        g.create_dataset("descriptors", data=features.descriptors.T.astype(np.float32))
-        g.create_dataset("scores", data=features.scores.astype(np.float32))
-        g.create_dataset("scales", data=features.scales.astype(np.float32))
-        g.create_dataset("image_size", data=np.array(features.image_size, np.int64))
-        for k, v in features.extra.items():
-            if isinstance(v, (str, int, float, bool)):
-                g.attrs[k] = v
+        write_group(g, features)
         self._h5.flush()
 
     def read(self, name: str) -> Features:
