@@ -154,6 +154,10 @@ def test_subsets_follow_the_papers_thresholds():
     assert pair_subset(P(-15.0, math.nan, math.nan), "view", cfg) == "hard"
     assert pair_subset(P(40, -19.0, 29.0), "light", cfg) == "easy"
     assert pair_subset(P(5, 19.0, 31.0), "light", cfg) == "hard"
+    assert pair_subset(P(5, 0.0, 0.0), "light", cfg) == "easy"  # two-way: same Sun counts as easy
+    assert pair_subset(P(5, 0.0, 0.0), "light3", cfg) == "same"
+    assert pair_subset(P(5, 0.0, 12.0), "light3", cfg) == "easy"
+    assert pair_subset(P(5, 25.0, 0.0), "light3", cfg) == "hard"
     assert pair_subset(P(5, math.nan, math.nan), "listed", cfg, {"p": "viewpoint"}) == "viewpoint"
     assert subset_rule([P(10, 0.0, 0.0), P(20, 0.0, 0.0)], cfg) == "view"  # same Sun: split by view
     assert subset_rule([P(10, 0.0, 0.0), P(20, 5.0, 0.0)], cfg) == "light"

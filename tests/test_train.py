@@ -3,6 +3,7 @@ guard, strict configs, the CLI. Runs on a tiny homography-pair dataset with exac
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 from pathlib import Path
@@ -321,3 +322,41 @@ def test_cli_train_and_resume(tiny, tmp_path):
     r = runner.invoke(app, ["train", "--resume", "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert "step 4/4" in r.output
+
+
+def test_sigterm_to_the_process_group_saves_the_current_step(tiny, tmp_path):
+    """Slurm and Ctrl-C signal every process of the group, data-loader workers included: the run
+    still finishes its step, saves it and exits cleanly (a dead worker used to make it raise)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    args = overrides(tiny, steps=400, **small_loss("r2d2"), **NARROW,
+                     **{"data.workers": 2, "train.checkpoint_every": 1000, "train.val_every": 1000})
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cfg_file = tmp_path / "cfg.yaml"
+    cfg_file.write_text("name: sigterm\n")
+    cli = Path(sys.executable).parent / "astrofeat"
+    proc = subprocess.Popen([str(cli), "train", str(cfg_file), *args, "--out", str(out)],
+                            start_new_session=True, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            rows = list(csv.DictReader(open(out / "train.csv"))) if (out / "train.csv").is_file() else []
+            if len(rows) >= 3:
+                break
+            assert proc.poll() is None, proc.stdout.read().decode()
+            time.sleep(0.5)
+        else:
+            pytest.fail("training made no progress in 240 s")
+        os.killpg(proc.pid, signal.SIGTERM)
+        output, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, output.decode()[-2000:]
+    state = json.loads((out / "last" / "trainer_state.json").read_text())
+    logged = max(int(r["step"]) for r in csv.DictReader(open(out / "train.csv")))
+    assert 3 <= state["step"] < 400 and state["step"] >= logged

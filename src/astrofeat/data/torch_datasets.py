@@ -231,7 +231,15 @@ class StreamSampler(Sampler[list[int]]):
 
 def worker_init_fn(worker_id: int) -> None:
     """Give each DataLoader worker its own seed for numpy's and Python's global generators, derived
-    from the worker's torch seed (the loader's base seed + worker id)."""
+    from the worker's torch seed (the loader's base seed + worker id).
+
+    Workers also ignore SIGINT and SIGTERM: Ctrl-C, Slurm or ``kill -- -PGID`` signal the whole
+    process group, and a worker that died of it made the trainer raise before it could save. The
+    trainer finishes its step, saves and shuts the loader down (workers also exit when it dies)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     seed = torch.initial_seed() % 2 ** 32
     np.random.seed(seed)
     random.seed(seed)

@@ -67,7 +67,8 @@ class PoseConfig:
 @dataclass
 class SubsetConfig:
     """Easy/hard split (sec. V-B). rule: 'auto' (light when the dataset varies the Sun, else view),
-    'view', 'light' or 'listed' (dataset.json extra.subsets, e.g. HPatches i_/v_)."""
+    'view', 'light', 'light3' (same Sun / easy / hard light) or 'listed' (dataset.json extra.subsets,
+    e.g. HPatches i_/v_)."""
 
     rule: str = "auto"
     view_easy_deg: float = 15.0

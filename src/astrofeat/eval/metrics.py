@@ -143,8 +143,8 @@ def subset_rule(pairs: list, cfg: SubsetConfig, listed: dict | None = None) -> s
     (finite, non-zero alpha or beta), else 'view' when view changes are known, else 'listed'
     when the dataset lists subsets, else 'all'."""
     rule = cfg.rule
-    if rule not in ("auto", "view", "light", "listed", "all"):
-        raise ValueError(f"subsets.rule must be auto, view, light, listed or all, got {rule!r}")
+    if rule not in ("auto", "view", "light", "light3", "listed", "all"):
+        raise ValueError(f"subsets.rule must be auto, view, light, light3, listed or all, got {rule!r}")
     if rule != "auto":
         return rule
     light = [(p.light_alpha_deg, p.light_beta_deg) for p in pairs]
@@ -157,14 +157,17 @@ def subset_rule(pairs: list, cfg: SubsetConfig, listed: dict | None = None) -> s
 
 def pair_subset(pair, rule: str, cfg: SubsetConfig, listed: dict | None = None) -> str:
     """'easy' or 'hard' for one pair under ``rule`` (sec. V-B): view: |phi| < 15 deg; light:
-    |alpha| < 20 and |beta| < 30 deg; listed: the dataset's own label; 'unknown' where the value is NaN."""
+    |alpha| < 20 and |beta| < 30 deg; light3: 'same' (the Sun unchanged, alpha = beta = 0), else light's
+    easy/hard; listed: the dataset's own label; 'unknown' where the value is NaN."""
     if rule == "view":
         v = pair.view_change_deg
         return "unknown" if not math.isfinite(v) else ("easy" if abs(v) < cfg.view_easy_deg else "hard")
-    if rule == "light":
+    if rule in ("light", "light3"):
         a, b = pair.light_alpha_deg, pair.light_beta_deg
         if not (math.isfinite(a) and math.isfinite(b)):
             return "unknown"
+        if rule == "light3" and abs(a) < 1e-6 and abs(b) < 1e-6:
+            return "same"
         return "easy" if abs(a) < cfg.light_alpha_easy_deg and abs(b) < cfg.light_beta_easy_deg else "hard"
     if rule == "listed":
         return str((listed or {}).get(pair.name, "all"))

@@ -43,7 +43,7 @@ COLUMNS = [
     "pose_status", "pose_n_inliers", "orientation_error_deg", "position_error_rel", "gt_pose_n_points",
     "gt_pose_n_inliers", "gt_vs_label_deg", "est_vs_label_deg", "error",
 ]
-SUBSET_ORDER = ("easy", "hard", "illumination", "viewpoint", "sequence", "unknown", "all")
+SUBSET_ORDER = ("same", "easy", "hard", "illumination", "viewpoint", "sequence", "unknown", "all")
 
 
 @dataclass
