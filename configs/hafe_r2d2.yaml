@@ -45,6 +45,7 @@ train:
   seed: 0
   val_every: 1500
   checkpoint_every: 250
+  grad_clip: 2.0        # our choice: usual norms 0.2-1.5; one spike of 8e4 wrecked an unclipped run (docs/training.md)
 runtime:
   device: cpu
   bf16: auto

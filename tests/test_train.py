@@ -360,3 +360,35 @@ def test_sigterm_to_the_process_group_saves_the_current_step(tiny, tmp_path):
     state = json.loads((out / "last" / "trainer_state.json").read_text())
     logged = max(int(r["step"]) for r in csv.DictReader(open(out / "train.csv")))
     assert 3 <= state["step"] < 400 and state["step"] >= logged
+
+
+def test_grad_clip_bounds_the_update_gradient_and_logs_the_raw_norm(tiny, tmp_path):
+    cfg = config(tiny, "hafe-r2d2", "r2d2", steps=2, narrow=True, **{"train.grad_clip": 1e-3})
+    trainer = Trainer(cfg, tmp_path / "run")
+    batch = next(iter(trainer._loader()))
+    terms = trainer.train_step(batch)
+    grads = [p.grad for p in trainer.model.parameters() if p.grad is not None]
+    clipped = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])))
+    assert terms["grad_norm"] > 1e-2, "raw norm logged, not the clipped one"
+    assert clipped <= 1e-3 * 1.01
+    with pytest.raises(ValueError, match="grad_clip"):
+        config(tiny, "hafe-r2d2", "r2d2", narrow=True, **{"train.grad_clip": -1}).check()
+
+
+def test_init_starts_from_a_checkpoint(tiny, tmp_path):
+    from astrofeat.models.registry import build, save_checkpoint
+
+    torch.manual_seed(5)
+    start = build("hafe-r2d2", {"down": [8, 8, 8, 8, 8], "up": [8, 8, 8], "unet_out": 16, "descriptor_dim": 16})
+    save_checkpoint(start, tmp_path / "start")
+    trainer = Trainer(config(tiny, "hafe-r2d2", "r2d2", narrow=True, **{"train.init": tmp_path / "start"}),
+                      tmp_path / "run")
+    for k, v in start.state_dict().items():
+        assert torch.equal(trainer.model.state_dict()[k], v), k
+    save_checkpoint(build("lafe"), tmp_path / "other")
+    with pytest.raises(ValueError, match="train.init"):
+        Trainer(config(tiny, "hafe-r2d2", "r2d2", narrow=True, **{"train.init": tmp_path / "other"}), tmp_path / "r2")
+    wide = build("hafe-r2d2", {"down": [8, 8, 8, 8, 16], "up": [8, 8, 8], "unet_out": 16, "descriptor_dim": 16})
+    save_checkpoint(wide, tmp_path / "wide")
+    with pytest.raises(ValueError, match="does not fit model.config"):
+        Trainer(config(tiny, "hafe-r2d2", "r2d2", narrow=True, **{"train.init": tmp_path / "wide"}), tmp_path / "r3")

@@ -108,6 +108,10 @@ class TrainSection:
     steps: training steps (batches), not epochs. val_every: validation interval in steps (the paper
     validates every 1500). checkpoint_every: interval of the resumable checkpoint. log_every: CSV /
     TensorBoard interval. max_nonfinite: consecutive skipped (non-finite) steps before the run stops.
+    grad_clip: clip the global gradient norm to this (0 = off). One finite spike (HAFE-R2D2 on the
+    synthetic world: norm 8e4 where 0.2-1.5 is usual) fills Adam's second moment for hundreds of
+    steps and destroyed the run, which the non-finite guard cannot see. init: a checkpoint whose
+    weights start the network (a fresh optimiser; empty = the architecture's initialisation).
     """
 
     steps: int = 24000
@@ -119,6 +123,8 @@ class TrainSection:
     checkpoint_every: int = 250
     log_every: int = 10
     max_nonfinite: int = 50
+    grad_clip: float = 0.0
+    init: str = ""
 
 
 @dataclass
@@ -167,6 +173,8 @@ class TrainConfig:
                 raise ValueError(f"train.{k}: must be >= 1, got {getattr(o, k)}")
         if o.lr <= 0 or o.weight_decay < 0:
             raise ValueError(f"train: lr must be > 0 and weight_decay >= 0, got {o.lr}, {o.weight_decay}")
+        if o.grad_clip < 0:
+            raise ValueError(f"train.grad_clip: must be >= 0 (0 = off), got {o.grad_clip}")
         # YAML 1.1 reads a bare on/off as a boolean, which reaches this str field as "True"/"False"
         self.runtime.bf16 = {"true": "on", "false": "off"}.get(str(self.runtime.bf16).lower(), self.runtime.bf16)
         if self.runtime.bf16 not in ("auto", "on", "off"):

@@ -97,7 +97,17 @@ class Trainer:
         from astrofeat.models.registry import build, load
 
         torch.manual_seed(cfg.train.seed)
-        self.model = build(cfg.model.name, cfg.model.config).to(self.device)
+        self.model = build(cfg.model.name, cfg.model.config)
+        if cfg.train.init:
+            start = load(cfg.train.init)
+            if start.arch_name != self.model.arch_name:
+                raise ValueError(f"train.init: {cfg.train.init} holds a {start.arch_name}, not a {self.model.arch_name}")
+            try:
+                self.model.load_state_dict(start.state_dict())
+            except RuntimeError as e:
+                raise ValueError(f"train.init: {cfg.train.init} does not fit model.config ({str(e).splitlines()[0]}; "
+                                 f"its config: {start.config})") from None
+        self.model = self.model.to(self.device)
         if rt.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.loss = build_loss(cfg).to(self.device)
@@ -290,7 +300,8 @@ class Trainer:
         if finite or self.world > 1:
             total.backward()  # under DDP every rank must join the gradient all-reduce
             params = [p for g in self.optimizer.param_groups for p in g["params"] if p.grad is not None]
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, float("inf"))) if params else 0.0
+            clip = self.cfg.train.grad_clip if self.cfg.train.grad_clip > 0 else float("inf")
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, clip)) if params else 0.0  # norm before clipping
             finite = finite and math.isfinite(grad_norm)
         finite = self._all_finite(finite)
         if finite:

@@ -1,0 +1,44 @@
+"""The weights that ship in src/astrofeat/weights/: each loads by name (hash checked, no code run), has a
+model card with its provenance, was trained on the synthetic world only, and extracts features."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import astrofeat
+from astrofeat.io import read_image
+from astrofeat.demo import shipped_models
+from astrofeat.models.registry import SHIPPED_DIR
+
+RESOURCES = SHIPPED_DIR.parent / "resources"
+
+#: the networks issue 8 requires to ship; others found in the folder are checked the same way
+REQUIRED = ("hafe-r2d2", "lafe")
+EVALUATION_BODIES = ("eros", "67p", "churyumov")
+
+
+def test_required_weights_ship():
+    assert set(REQUIRED) <= set(shipped_models()), f"shipped: {shipped_models()}"
+
+
+@pytest.mark.parametrize("name", sorted(set(REQUIRED) | set(shipped_models())))
+def test_shipped_checkpoint_card_and_features(name):
+    torch.set_num_threads(1)
+    d = SHIPPED_DIR / name
+    meta = json.loads((d / "model.json").read_text())
+    assert meta["architecture"] == name and meta["steps"] > 0
+    card = (d / "README.md").read_text()
+    for needed in ("## Training", "steps", "batch", "wall time", "hardware", "astrofeat render"):
+        assert needed in card, f"{d / 'README.md'} lacks {needed!r}"
+    provenance = json.dumps(meta["data"]).lower()
+    assert "procedural" in provenance
+    assert not any(b in provenance for b in EVALUATION_BODIES), f"{name} names an evaluation body: {provenance}"
+    model = astrofeat.load(name)
+    assert not model.training
+    image = read_image(RESOURCES / "moon.png")[:192, :256]  # real cratered texture, not noise
+    feats = astrofeat.extractor(name, pyramid=False).extract(image)
+    assert len(feats.keypoints) > 0 and feats.descriptors.shape[1] == model.descriptor_dim
+    assert np.allclose(np.linalg.norm(feats.descriptors, axis=1), 1.0, atol=1e-3)
