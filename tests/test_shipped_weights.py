@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+
 import pytest
 import torch
 
@@ -17,7 +18,8 @@ RESOURCES = SHIPPED_DIR.parent / "resources"
 
 #: the networks issue 8 requires to ship; others found in the folder are checked the same way
 REQUIRED = ("hafe-r2d2", "lafe")
-EVALUATION_BODIES = ("eros", "67p", "churyumov")
+#: the synthetic world and the development shapes; never the evaluation bodies Eros or 67P
+TRAINING_BODIES = {"procedural", "bennu", "itokawa", "kw4alpha", "psyche"}
 
 
 def test_required_weights_ship():
@@ -33,9 +35,8 @@ def test_shipped_checkpoint_card_and_features(name):
     card = (d / "README.md").read_text()
     for needed in ("## Training", "steps", "batch", "wall time", "hardware", "astrofeat render"):
         assert needed in card, f"{d / 'README.md'} lacks {needed!r}"
-    provenance = json.dumps(meta["data"]).lower()
-    assert "procedural" in provenance
-    assert not any(b in provenance for b in EVALUATION_BODIES), f"{name} names an evaluation body: {provenance}"
+    bodies = {c.split("--body ")[1].split()[0].lower() for c in meta["data"]["render_commands"]}
+    assert "procedural" in bodies and bodies <= TRAINING_BODIES, f"{name} trained on {bodies}"
     model = astrofeat.load(name)
     assert not model.training
     image = read_image(RESOURCES / "moon.png")[:192, :256]  # real cratered texture, not noise

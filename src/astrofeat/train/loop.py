@@ -98,7 +98,7 @@ class Trainer:
 
         torch.manual_seed(cfg.train.seed)
         self.model = build(cfg.model.name, cfg.model.config)
-        if cfg.train.init:
+        if cfg.train.init and not resume:  # a resumed run reads its own weights below
             start = load(cfg.train.init)
             if start.arch_name != self.model.arch_name:
                 raise ValueError(f"train.init: {cfg.train.init} holds a {start.arch_name}, not a {self.model.arch_name}")
