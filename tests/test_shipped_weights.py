@@ -17,7 +17,7 @@ from astrofeat.models.registry import SHIPPED_DIR
 RESOURCES = SHIPPED_DIR.parent / "resources"
 
 #: the networks issue 8 requires to ship; others found in the folder are checked the same way
-REQUIRED = ("hafe-r2d2", "lafe")
+REQUIRED = ("hafe-r2d2", "hafe-disk", "lafe", "lafe-sm")
 #: the synthetic world and the development shapes; never the evaluation bodies Eros or 67P
 TRAINING_BODIES = {"procedural", "bennu", "itokawa", "kw4alpha", "psyche"}
 

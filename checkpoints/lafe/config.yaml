@@ -54,6 +54,6 @@ runtime:
   bf16: auto
   channels_last: true
   threads: 1
-  progress: true
+  progress: false
 distill:
   teacher: runs/hafe_r2d2/last

@@ -1,0 +1,59 @@
+name: lafe-sm
+model:
+  name: lafe-sm
+  config:
+    backbone: mn2
+    desc_se: false
+    descriptor_dim: 128
+    desc_channels: 128
+    desc_expansion: 6
+    desc_kernel: 3
+    desc_activation: hardswish
+loss:
+  name: distill
+  config:
+    w1_init: 0.0
+    w2_init: 0.0
+data:
+  datasets:
+  - /work/data/train_proc16
+  - /work/data/train_bennu
+  - /work/data/train_itokawa
+  val_datasets: []
+  render: null
+  crop: 192
+  val_crop: 0
+  val_max: 64
+  homography_pairs: true
+  workers: 0
+  augment:
+    min_edge: 256
+    max_edge: 1024
+    pyramid_k: 1.189207115002721
+    flip: true
+    noise: 0.0
+    gain: 1.2
+    rotation_deg: 17.4
+    projection: 0.701
+    student_gain: 1.3
+    student_noise: 0.0
+train:
+  steps: 400
+  batch: 8
+  lr: 0.001
+  weight_decay: 1.71e-08
+  seed: 0
+  val_every: 100
+  checkpoint_every: 25
+  log_every: 10
+  max_nonfinite: 50
+  grad_clip: 0.0
+  init: ''
+runtime:
+  device: cpu
+  bf16: 'on'
+  channels_last: true
+  threads: 1
+  progress: false
+distill:
+  teacher: hafe-r2d2

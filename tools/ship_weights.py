@@ -1,0 +1,88 @@
+"""Package a training run as shipped weights: ``src/astrofeat/weights/<name>/`` with the checkpoint,
+its data provenance in ``model.json`` and a model card ``README.md``.
+
+The card is written from what the run recorded (config, steps, wall time, hardware, ``val.csv``) plus
+a held-out evaluation table (``summary.md`` rows of ``astrofeat evaluate``) and free notes. The
+training data are described by the render commands of session 2's synthetic world (``RENDER``;
+checkpoints/README.md); pass ``--render-file`` for other data.
+
+    python tools/ship_weights.py runs/lafe lafe --checkpoint best --eval-md eval_lafe.md --notes "..."
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+from astrofeat.models.registry import load_checkpoint, save_checkpoint
+
+RENDER = [
+    "astrofeat render --pairs 1400 --size 512 --seed 101 --body procedural --body-seeds 1-16 --close-up 0.25 "
+    "--light mix:same=0.3,easy=0.3,eq17=0.4 --split-val 0.05 --workers 2 data/train_proc16",
+    "astrofeat render --pairs 150 --size 512 --seed 102 --body bennu --close-up 0.25 "
+    "--light mix:same=0.3,easy=0.3,eq17=0.4 --split-val 0.05 --workers 2 data/train_bennu",
+    "astrofeat render --pairs 150 --size 512 --seed 103 --body itokawa --close-up 0.25 "
+    "--light mix:same=0.3,easy=0.3,eq17=0.4 --split-val 0.05 --workers 2 data/train_itokawa",
+]
+BODIES = "procedural seeds 1-16, Bennu, Itokawa (never Eros or 67P)"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path, help="run directory of `astrofeat train --out`")
+    ap.add_argument("name", help="shipped name, e.g. lafe")
+    ap.add_argument("--checkpoint", default="best", choices=["best", "last"])
+    ap.add_argument("--eval-md", type=Path, help="markdown of the held-out evaluation for the card")
+    ap.add_argument("--notes", default="", help="free text for the card's Notes section")
+    ap.add_argument("--hardware-note", default="1 torch thread", help="appended to the recorded hardware")
+    ap.add_argument("--render-file", type=Path, help="text file, one render command per line (default: RENDER)")
+    ap.add_argument("--teacher", default="hafe-r2d2 (shipped)", help="teacher description for students")
+    args = ap.parse_args()
+
+    render = args.render_file.read_text().splitlines() if args.render_file else RENDER
+    model = load_checkpoint(args.run / args.checkpoint)
+    meta = {k: model.checkpoint_meta.get(k) for k in ("training", "data", "steps", "metrics", "notes")}
+    last = json.loads((args.run / "last" / "trainer_state.json").read_text())
+    teacher = args.teacher if (meta["data"] or {}).get("teacher") else None
+    meta["data"] = {"datasets": [c.split()[-1] for c in render], "render_commands": render,
+                    "teacher": teacher, "bodies": BODIES}
+    meta["notes"] = args.notes
+    dest = Path(__file__).resolve().parents[1] / "src" / "astrofeat" / "weights" / args.name
+    save_checkpoint(model, dest, meta)
+
+    t = meta["training"]
+    cfg = t["config"]
+    val = list(csv.DictReader(open(args.run / "val.csv")))
+    n_params = sum(p.numel() for p in model.parameters())
+    lines = [
+        f"# Model card: {args.name}", "",
+        f"Architecture `{model.checkpoint_meta['architecture']}` ({n_params:,} parameters), trained with "
+        f"astrofeat {model.checkpoint_meta['astrofeat_version']}, torch {model.checkpoint_meta['torch_version']}.", "",
+        "## Training", "",
+        f"- loss: `{cfg['loss']['name']}` ({json.dumps(cfg['loss'].get('config') or {})})",
+        f"- steps: {meta['steps']} of this checkpoint ({args.checkpoint}/), run stopped at step {last['step']}; "
+        f"batch {t['batch']}, crop {t['crop']}², Adam lr {cfg['train']['lr']}, weight decay "
+        f"{cfg['train']['weight_decay']}, seed {t['seed']}",
+        f"- bf16 autocast: {t['bf16']}; hardware: {t['hardware']} ({args.hardware_note})",
+        f"- wall time to this checkpoint: {t['wall_time_s'] / 60:.0f} min; whole run: {last['wall_time_s'] / 60:.0f} min",
+        f"- data: {BODIES if not args.render_file else 'see the render commands'}, rendered with:", "",
+        *[f"      {c}" for c in render], ""]
+    if teacher:
+        lines.append(f"- teacher: {teacher} (eq. 13 distillation)")
+    lines += ["", "## Validation during training (deterministic val crops of the training datasets' val split)", ""]
+    if val:
+        keys = [k for k in val[0] if k != "step"]
+        lines += ["| step | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+        lines += [f"| {r['step']} | " + " | ".join(f"{float(r[k]):.4g}" for k in keys) + " |" for r in val]
+    if args.eval_md:
+        lines += ["", "## Held-out evaluation", "", args.eval_md.read_text().rstrip()]
+    if args.notes:
+        lines += ["", "## Notes", "", args.notes]
+    lines += ["", "Reproduce: the render commands above, then the training command in the README's Status section."]
+    (dest / "README.md").write_text("\n".join(lines) + "\n")
+    print("shipped", dest)
+
+
+if __name__ == "__main__":
+    main()
