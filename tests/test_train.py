@@ -304,6 +304,29 @@ def test_bf16_and_channels_last_run(tiny, tmp_path):
     assert summary["skipped"] == 0
 
 
+def test_resume_refuses_a_teacher_whose_weights_changed(tiny, teacher, tmp_path):
+    """The teacher is named by a path (often another run's last/, which moves on when that run
+    continues): a resume checks the weights themselves, not the path."""
+    import shutil
+
+    from astrofeat.models.registry import build, save_checkpoint
+
+    path = tmp_path / "teacher"
+    shutil.copytree(teacher, path)
+    Trainer(config(tiny, "lafe", "distill", steps=5, teacher=str(path)), tmp_path / "run").fit()
+    original = tmp_path / "original"
+    shutil.copytree(path, original)
+    torch.manual_seed(1)  # other weights, same architecture, same path
+    narrow = {"down": [8, 8, 8, 8, 8], "up": [8, 8, 8], "unet_out": 16, "descriptor_dim": 128}
+    save_checkpoint(build("hafe-r2d2", narrow), path, {"notes": "another teacher"})
+    with pytest.raises(ValueError, match="teacher .* now has other weights"):
+        Trainer(config(tiny, "lafe", "distill", steps=8, teacher=str(path)), tmp_path / "run", resume=True)
+    shutil.rmtree(path)
+    shutil.copytree(original, path)  # the same weights again: the resume goes on
+    resumed = Trainer(config(tiny, "lafe", "distill", steps=8, teacher=str(path)), tmp_path / "run", resume=True)
+    assert resumed.step == 5
+
+
 def test_cli_train_and_resume(tiny, tmp_path):
     from typer.testing import CliRunner
 

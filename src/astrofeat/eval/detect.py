@@ -11,7 +11,6 @@ Dense maps of one image (DESIGN.md, "Dense network output"), batch dimension dro
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass
@@ -223,20 +222,6 @@ def sparse_from_levels(maps_per_level: list[dict], levels: list[Level], stride: 
     return Features(kp, scales, sc, desc, image_size, {"metric": "l2", "levels": len(levels)})
 
 
-def _model_fingerprint(model) -> str:
-    """SHA-256 over the model's parameters and buffers, so cached features name the weights they came from."""
-    h = hashlib.sha256()
-    state = model.state_dict() if hasattr(model, "state_dict") else {}
-    for k in sorted(state):
-        t = state[k].detach().cpu().contiguous()
-        if str(t.dtype) == "torch.bfloat16":  # numpy has no bfloat16
-            t = t.float()
-        h.update(k.encode())
-        h.update(str(tuple(t.shape)).encode())
-        h.update(t.numpy().tobytes())
-    return h.hexdigest()
-
-
 class DenseExtractor:
     """:class:`~astrofeat.features.Extractor` for any network with the dense-output contract.
 
@@ -266,7 +251,9 @@ class DenseExtractor:
 
     def config(self) -> dict:
         if self._fingerprint is None:
-            self._fingerprint = _model_fingerprint(self.model) if self.model is not None else ""
+            from astrofeat.models.registry import weights_fingerprint
+
+            self._fingerprint = weights_fingerprint(self.model) if self.model is not None else ""
         return {"type": "dense", "name": self.name, "model": type(self.model).__name__,
                 "weights_sha256": self._fingerprint, "stride": self.stride, "size_multiple": self.size_multiple,
                 "multiscale": self.multiscale, "descriptor_metric": "l2", "detect": asdict(self.cfg)}

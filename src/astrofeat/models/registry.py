@@ -102,6 +102,21 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def weights_fingerprint(model: torch.nn.Module) -> str:
+    """SHA-256 over a model's parameters and buffers (names, shapes, values): names the weights
+    themselves, whatever file or folder they were loaded from (feature caches, distillation resume)."""
+    h = hashlib.sha256()
+    state = model.state_dict()
+    for k in sorted(state):
+        t = state[k].detach().cpu().contiguous()
+        if t.dtype == torch.bfloat16:  # numpy has no bfloat16
+            t = t.float()
+        h.update(k.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()
+
+
 def save_checkpoint(model: DenseFeatureNet, path: str | Path, meta: dict | None = None) -> Path:
     """Write ``path/model.safetensors`` and ``path/model.json`` (atomically, weights first).
 

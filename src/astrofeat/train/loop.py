@@ -94,7 +94,7 @@ class Trainer:
         self.wall_time = 0.0
         self.datasets_used: list[str] = []
 
-        from astrofeat.models.registry import build, load
+        from astrofeat.models.registry import build, load, weights_fingerprint
 
         torch.manual_seed(cfg.train.seed)
         self.model = build(cfg.model.name, cfg.model.config)
@@ -111,11 +111,14 @@ class Trainer:
         if rt.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.loss = build_loss(cfg).to(self.device)
-        self.teacher = None
+        self.teacher, self.teacher_sha256 = None, None
         if cfg.loss.name == "distill":
             self.teacher = load(cfg.distill.teacher, device=self.device).eval()
             for p in self.teacher.parameters():
                 p.requires_grad_(False)
+            # a resume must distil from the same weights, not just the same path (a run directory's
+            # last/ moves on when its training continues)
+            self.teacher_sha256 = weights_fingerprint(self.teacher)
             if rt.channels_last:
                 self.teacher = self.teacher.to(memory_format=torch.channels_last)
         params = list(self.model.parameters()) + list(self.loss.parameters())
@@ -205,7 +208,7 @@ class Trainer:
 
     def _state_doc(self) -> dict:
         return {"step": self.step, "skipped": self.skipped, "best": self.best, "wall_time_s": self.wall_time,
-                "world_size": self.world, "config": to_dict(self.cfg)}
+                "world_size": self.world, "config": to_dict(self.cfg), "teacher_sha256": self.teacher_sha256}
 
     def save(self) -> None:
         """Write ``last/`` (weights, meta, trainer state) atomically; rank 0 only."""
@@ -238,6 +241,11 @@ class Trainer:
         if diffs:
             raise ValueError(f"{path}: the run was made with a different config ({', '.join(diffs)}); "
                              f"resume with the same config (or start a new --out)")
+        saved = doc.get("teacher_sha256")  # absent in states written before it was recorded
+        if saved and self.teacher_sha256 and saved != self.teacher_sha256:
+            raise ValueError(f"{path}: the teacher {self.cfg.distill.teacher} now has other weights than the run "
+                             f"was distilled from (sha256 {self.teacher_sha256[:12]}... vs {saved[:12]}...); "
+                             "restore that teacher or start a new --out")
         if doc["world_size"] != self.world:
             raise ValueError(f"{path}: saved with world size {doc['world_size']}, resuming with {self.world}")
         self.model.load_state_dict(tensors["model"])
