@@ -15,7 +15,7 @@ import csv
 import json
 from pathlib import Path
 
-from astrofeat.models.registry import load_checkpoint, save_checkpoint
+from astrofeat.models.registry import SHIPPED_DIR, load_checkpoint, save_checkpoint
 
 RENDER = [
     "astrofeat render --pairs 1400 --size 512 --seed 101 --body procedural --body-seeds 1-16 --close-up 0.25 "
@@ -41,14 +41,15 @@ def main() -> None:
     args = ap.parse_args()
 
     render = args.render_file.read_text().splitlines() if args.render_file else RENDER
+    bodies = "see the render commands" if args.render_file else BODIES
     model = load_checkpoint(args.run / args.checkpoint)
     meta = {k: model.checkpoint_meta.get(k) for k in ("training", "data", "steps", "metrics", "notes")}
     last = json.loads((args.run / "last" / "trainer_state.json").read_text())
     teacher = args.teacher if (meta["data"] or {}).get("teacher") else None
     meta["data"] = {"datasets": [c.split()[-1] for c in render], "render_commands": render,
-                    "teacher": teacher, "bodies": BODIES}
+                    "teacher": teacher, "bodies": bodies}
     meta["notes"] = args.notes
-    dest = Path(__file__).resolve().parents[1] / "src" / "astrofeat" / "weights" / args.name
+    dest = SHIPPED_DIR / args.name
     save_checkpoint(model, dest, meta)
 
     t = meta["training"]
@@ -66,7 +67,7 @@ def main() -> None:
         f"{cfg['train']['weight_decay']}, seed {t['seed']}",
         f"- bf16 autocast: {t['bf16']}; hardware: {t['hardware']} ({args.hardware_note})",
         f"- wall time to this checkpoint: {t['wall_time_s'] / 60:.0f} min; whole run: {last['wall_time_s'] / 60:.0f} min",
-        f"- data: {BODIES if not args.render_file else 'see the render commands'}, rendered with:", "",
+        f"- data: {bodies}, rendered with:", "",
         *[f"      {c}" for c in render], ""]
     if teacher:
         lines.append(f"- teacher: {teacher} (eq. 13 distillation)")
