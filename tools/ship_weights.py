@@ -54,7 +54,7 @@ def main() -> None:
 
     t = meta["training"]
     cfg = t["config"]
-    val = list(csv.DictReader(open(args.run / "val.csv")))
+    val = list(csv.DictReader((args.run / "val.csv").read_text().splitlines()))
     n_params = sum(p.numel() for p in model.parameters())
     lines = [
         f"# Model card: {args.name}", "",
