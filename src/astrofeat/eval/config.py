@@ -28,8 +28,10 @@ class DetectConfig:
 
 @dataclass
 class MatchConfig:
-    """Mutual nearest neighbours on descriptor distance (sec. III-D)."""
+    """Mutual nearest neighbours on descriptor distance (sec. III-D), or LightGlue (``method``)."""
 
+    method: str = "nn"  # 'nn' (the protocol's matcher) or 'lightglue' (astrofeat.eval.lightglue, learned)
+    lightglue_threshold: float = 0.1  # LightGlue keeps matches whose score is at least this
     mutual: bool = True
     ratio: Optional[float] = None  # Lowe's ratio test threshold; None = off
     # scale-restricted matching for pyramid features ([59]); None = on exactly when both feature sets

@@ -143,9 +143,15 @@ def is_multiscale(f: Features) -> bool:
 def match_features(f1: Features, f2: Features, cfg: MatchConfig | None = None) -> np.ndarray:
     """(M, 2) matches between two feature sets with the protocol's settings: mutual NN (+ ratio test),
     scale-restricted when ``cfg.scale_restricted`` is on, or unset and both sets come from a
-    multi-level pyramid."""
+    multi-level pyramid; or LightGlue's matches with ``cfg.method == "lightglue"``."""
     cfg = cfg or MatchConfig()
     metric = descriptor_metric(f1, f2)
+    if cfg.method == "lightglue":
+        from astrofeat.eval.lightglue import lightglue_for
+
+        return lightglue_for(f1, cfg.lightglue_threshold)(f1, f2)
+    if cfg.method != "nn":
+        raise ValueError(f"match.method must be 'nn' or 'lightglue', got {cfg.method!r}")
     restrict = cfg.scale_restricted
     if restrict is None:
         restrict = is_multiscale(f1) and is_multiscale(f2)

@@ -1,6 +1,7 @@
 """Turn a ``--method`` argument into an :class:`~astrofeat.features.Extractor`.
 
-A method is a baseline name (rootsift, sift, orb, akaze), a shipped model name (``astrofeat.load``),
+A method is a baseline name (rootsift, sift, orb, akaze), a pretrained peer (``disk-orig``, ``xfeat``;
+:mod:`astrofeat.models.peers`), a shipped model name (``astrofeat.load``),
 a checkpoint path, or an ``.onnx`` file (the deployment stage's ``astrofeat.deploy.onnx_runtime.OnnxExtractor``,
 constructed as ``OnnxExtractor(path, config=DetectConfig)``), or an Extractor object (tests, scripts).
 """
@@ -18,14 +19,58 @@ def slug(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "method"
 
 
+MATCHER_SUFFIXES = ("+lightglue", "+nn")
+
+
+class WithMatcher:
+    """An extractor whose features are matched by ``match_method`` (``"lightglue"`` or ``"nn"``) instead of
+    the evaluation's ``match.method``. Its features are the wrapped extractor's (one feature file,
+    ``feature_key``); only the table name and the matcher differ."""
+
+    def __init__(self, base, match_method: str):
+        self.base = base
+        self.match_method = match_method
+        self.name = f"{base.name}+{match_method}"
+        self.feature_key = getattr(base, "feature_key", base.name)
+
+    def extract(self, image):
+        return self.base.extract(image)
+
+    def config(self) -> dict:
+        return self.base.config()
+
+    def __getattr__(self, item):
+        if item == "base":  # not yet set (unpickling)
+            raise AttributeError(item)
+        return getattr(self.base, item)
+
+
+def split_matcher(text: str) -> tuple[str, str | None]:
+    """``"disk-orig+lightglue"`` -> ``("disk-orig", "lightglue")``; no suffix -> ``(text, None)``."""
+    for suffix in MATCHER_SUFFIXES:
+        if text.lower().endswith(suffix) and len(text) > len(suffix):
+            return text[: -len(suffix)], suffix[1:]
+    return text, None
+
+
 def resolve_method(spec, detect: DetectConfig | None = None):
-    """An Extractor for ``spec`` with the protocol's detection settings ``detect``."""
+    """An Extractor for ``spec`` with the protocol's detection settings ``detect``.
+
+    ``spec`` may end in ``+lightglue`` (or ``+nn``) to pick that matcher for this method alone
+    (:class:`WithMatcher`).
+    """
     detect = detect or DetectConfig()
     if not isinstance(spec, (str, Path)):
         if not isinstance(spec, Extractor):
             raise ValueError(f"method {spec!r} is neither a name, a path nor an Extractor")
         return spec
-    text = str(spec)
+    text, matcher = split_matcher(str(spec))
+    if matcher is not None:
+        return WithMatcher(resolve_method(text, detect), matcher)
+    if text.lower() == "xfeat":
+        from astrofeat.baselines.xfeat import XFeatConfig, XFeatExtractor
+
+        return XFeatExtractor(XFeatConfig(density=detect.density, max_features=detect.max_features))
     from astrofeat.baselines.opencv import BASELINES, BaselineConfig, make_baseline
 
     if text.lower() in BASELINES:

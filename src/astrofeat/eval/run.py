@@ -21,7 +21,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -149,8 +149,13 @@ def evaluate(dataset: str | Path, methods: list, out: str | Path, cfg: EvalConfi
     feature_dir = out / "features" / slug(ds.name)
     image_errors: dict[str, dict[str, str]] = {}
     t0 = time.perf_counter()
+    # a method that differs from another only in its matcher (name+lightglue) shares its feature file
+    feature_paths = {name: feature_dir / f"{slug(getattr(ex, 'feature_key', name))}.h5"
+                     for name, ex in zip(names, extractors)}
+    match_cfgs = {name: replace(cfg.match, method=getattr(ex, "match_method", None) or cfg.match.method)
+                  for name, ex in zip(names, extractors)}
     for name, ex in zip(names, extractors):
-        image_errors[name] = extract_features(ds, image_ids, ex, feature_dir / f"{slug(name)}.h5", cfg)
+        image_errors[name] = extract_features(ds, image_ids, ex, feature_paths[name], cfg)
 
     seconds = {"features": time.perf_counter() - t0}
     t0 = time.perf_counter()
@@ -160,7 +165,11 @@ def evaluate(dataset: str | Path, methods: list, out: str | Path, cfg: EvalConfi
     messages: list[str] = []
     no_geometry: list[str] = []
     no_gt: list[str] = []
-    files = {name: FeatureFile(feature_dir / f"{slug(name)}.h5", ex.config()) for name, ex in zip(names, extractors)}
+    opened: dict[Path, FeatureFile] = {}
+    for name, ex in zip(names, extractors):
+        if feature_paths[name] not in opened:
+            opened[feature_paths[name]] = FeatureFile(feature_paths[name], ex.config())
+    files = {name: opened[feature_paths[name]] for name in names}
     try:
         for p in _progress(pairs, cfg, desc="pairs"):
             subset = pair_subset(p, rule, cfg.subsets, listed)
@@ -188,13 +197,14 @@ def evaluate(dataset: str | Path, methods: list, out: str | Path, cfg: EvalConfi
                     rows.append(row)
                     continue
                 try:
-                    row.update(_score_pair(files[name], p, flow, ds, gt, geometry, K2, label_R, cfg))
+                    row.update(_score_pair(files[name], p, flow, ds, gt, geometry, K2, label_R, cfg,
+                                           match_cfgs[name]))
                 except (OSError, ValueError) as e:
                     row["error"] = f"pair {p.name}: {e}"
                     row["pose_status"] = "error"
                 rows.append(row)
     finally:
-        for f in files.values():
+        for f in opened.values():
             f.close()
     if no_geometry:
         messages.append(f"pose skipped for {len(no_geometry)} pair(s) whose image 1 has no geometry or image 2 "
@@ -251,10 +261,11 @@ def _ground_truth(ds: PairDataset, p: PairRecord, flow: np.ndarray, cfg: EvalCon
 
 
 def _score_pair(ff: FeatureFile, p: PairRecord, flow: np.ndarray, ds: PairDataset, gt: PoseEstimate | None,
-                xyz1: np.ndarray | None, K2: np.ndarray | None, label_R: np.ndarray | None, cfg: EvalConfig) -> dict:
+                xyz1: np.ndarray | None, K2: np.ndarray | None, label_R: np.ndarray | None, cfg: EvalConfig,
+                match_cfg=None) -> dict:
     f1, f2 = ff.read(p.image1), ff.read(p.image2)
     rec2 = ds.images[p.image2]
-    matches = match_features(f1, f2, cfg.match)
+    matches = match_features(f1, f2, match_cfg or cfg.match)
     mm = match_metrics(f1.keypoints, f2.keypoints, f1.descriptors, f2.descriptors, matches, flow,
                        (rec2.width, rec2.height), cfg.metrics.correct_px, f1.extra.get("metric", "l2"))
     row = mm.as_dict()
@@ -359,7 +370,8 @@ def write_config(path: Path, ds: PairDataset, pairs: list, extractors: list, nam
     import astrofeat
 
     d = {"dataset": {"root": str(ds.root), "name": ds.name, "pairs": len(pairs), "subset_rule": rule},
-         "methods": {n: e.config() for n, e in zip(names, extractors)}, "eval": asdict(cfg),
+         "methods": {n: {**e.config(), "match_method": getattr(e, "match_method", None) or cfg.match.method}
+                     for n, e in zip(names, extractors)}, "eval": asdict(cfg),
          "versions": {"astrofeat": astrofeat.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
                       "opencv": cv2.__version__}}
     return atomic_write_text(path, json.dumps(d, indent=2, default=str) + "\n")

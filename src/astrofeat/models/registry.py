@@ -232,8 +232,17 @@ def shipped_path(name: str) -> Path:
 
 
 def load(name_or_path: str | Path, device: str | torch.device = "cpu") -> DenseFeatureNet:
-    """A ready model (eval mode) from a shipped name (``"lafe"``, ``"hafe-r2d2"``, ...) or a checkpoint path."""
+    """A ready model (eval mode) from a shipped name (``"lafe"``, ``"hafe-r2d2"``, ...), a pretrained peer
+    network (``"disk-orig"``, :mod:`astrofeat.models.peers`) or a checkpoint path."""
     p = Path(name_or_path)
+    if isinstance(name_or_path, str) and not p.exists():
+        from astrofeat.models import peers
+
+        if name_or_path in peers.NETWORK_PEERS:
+            return peers.load_disk_orig(device)
+        if name_or_path in peers.EXTRACTOR_PEERS:
+            raise ValueError(f"{name_or_path} is a pretrained extractor with its own detection, not a dense network "
+                             f"of this project's contract: use it as a method (astrofeat.extractor('{name_or_path}'))")
     if isinstance(name_or_path, str) and name_or_path in ARCHITECTURES and not p.exists():
         d = shipped_path(name_or_path)
         if not (d / META_FILE).is_file() or not (d / WEIGHTS_FILE).is_file():

@@ -100,6 +100,11 @@ class Trainer:
         self.model = build(cfg.model.name, cfg.model.config)
         if cfg.train.init and not resume:  # a resumed run reads its own weights below
             start = load(cfg.train.init)
+            if start.arch_name == "hafe-disk" and self.model.arch_name == "hafe-r2d2":
+                from astrofeat.models.peers import init_r2d2u_from_disk
+
+                init_r2d2u_from_disk(self.model, start)  # U-Net + descriptor layer; R2D2 heads fresh
+                start = self.model
             if start.arch_name != self.model.arch_name:
                 raise ValueError(f"train.init: {cfg.train.init} holds a {start.arch_name}, not a {self.model.arch_name}")
             try:
