@@ -26,8 +26,9 @@ def extractor(model: str = "lafe", **settings):
     return _extractor(model, **settings)
 
 
-def match(f1, f2, ratio=None, mutual: bool = True):
-    """(M, 2) matches between two Features (mutual nearest neighbours); see :func:`astrofeat.deploy.api.match`."""
+def match(f1, f2, ratio=None, mutual: bool = True, method: str = "nn"):
+    """(M, 2) matches between two Features (mutual nearest neighbours, or ``method="lightglue"``); see
+    :func:`astrofeat.deploy.api.match`."""
     from astrofeat.deploy.api import match as _match
 
-    return _match(f1, f2, ratio=ratio, mutual=mutual)
+    return _match(f1, f2, ratio=ratio, mutual=mutual, method=method)

@@ -21,7 +21,8 @@ from astrofeat.features import Extractor, Features
 
 def make_extractor(spec, detect: DetectConfig | None = None, threads: int | None = None) -> Extractor:
     """An :class:`~astrofeat.features.Extractor` for ``spec``: a baseline name (rootsift, sift, orb,
-    akaze), a shipped network name, a checkpoint folder, an ``.onnx`` file or an Extractor.
+    akaze), a pretrained peer (disk-orig, xfeat), a shipped network name, a checkpoint folder, an
+    ``.onnx`` file or an Extractor.
 
     ``threads``: CPU threads for inference (None: all cores). For an ONNX file it sets ONNX Runtime's
     ``intra_op_num_threads`` of this extractor's session; for a torch network it sets torch's
@@ -61,13 +62,16 @@ def extractor(model: str = "lafe", max_features: int | None = None, pyramid: boo
     return make_extractor(str(model) if not isinstance(model, Extractor) else model, cfg, threads)
 
 
-def match(f1: Features, f2: Features, ratio: float | None = None, mutual: bool = True) -> np.ndarray:
+def match(f1: Features, f2: Features, ratio: float | None = None, mutual: bool = True,
+          method: str = "nn") -> np.ndarray:
     """Matches between two feature sets: (M, 2) int64, ``[i, j]`` = feature i of ``f1`` and j of ``f2``.
 
-    Mutual nearest neighbours on descriptor distance (L2, or Hamming for binary baselines), an
-    optional Lowe ratio test, and scale-restricted matching when both sets come from an image pyramid
-    (the evaluation protocol's matcher, :func:`astrofeat.eval.match.match_features`).
+    ``method="nn"``: mutual nearest neighbours on descriptor distance (L2, or Hamming for binary
+    baselines), an optional Lowe ratio test, and scale-restricted matching when both sets come from an
+    image pyramid (the evaluation protocol's matcher, :func:`astrofeat.eval.match.match_features`).
+    ``method="lightglue"``: LightGlue (DISK weights for 128-D descriptors, LighterGlue for XFeat's 64-D;
+    :mod:`astrofeat.eval.lightglue`).
     """
     from astrofeat.eval.match import match_features
 
-    return match_features(f1, f2, MatchConfig(mutual=mutual, ratio=ratio))
+    return match_features(f1, f2, MatchConfig(method=method, mutual=mutual, ratio=ratio))

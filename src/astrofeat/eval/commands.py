@@ -11,8 +11,9 @@ def evaluate_cmd(
     dataset: Path = typer.Argument(..., help="pair dataset root, an HPatches sequence folder, or a folder of sequences"),
     overrides: Optional[List[str]] = typer.Argument(None, help="config overrides, e.g. match.ratio=0.9 detect.border=8"),
     method: List[str] = typer.Option(["rootsift"], "--method", "-m",
-                                     help="baseline (rootsift, sift, orb, akaze), shipped model name, checkpoint "
-                                          "or .onnx file; repeat for several"),
+                                     help="baseline (rootsift, sift, orb, akaze), pretrained peer (disk-orig, "
+                                          "xfeat), shipped model name, checkpoint or .onnx file; NAME+lightglue "
+                                          "matches that method with LightGlue; repeat for several"),
     out: Path = typer.Option(..., "--out", "-o", help="output folder (features cache, CSV, tables, plots, report)"),
     split: Optional[str] = typer.Option("test", help="dataset split to evaluate; 'all' for every pair"),
     max_pairs: Optional[int] = typer.Option(None, help="evaluate this many evenly spaced pairs"),
