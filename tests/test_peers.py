@@ -146,3 +146,21 @@ def test_train_init_disk_orig_starts_hafe_disk_from_the_peer(tmp_path, same_sun)
                                                           "train.steps=1", "data.val_crop=256"])
     t = Trainer(cfg, tmp_path / "run")
     assert weights_fingerprint(t.model) == weights_fingerprint(peers.load_disk_orig())
+
+
+def test_evaluate_scores_a_method_with_both_matchers_from_one_feature_file(same_sun, tmp_path):
+    import json
+
+    from astrofeat.eval.config import EvalConfig
+    from astrofeat.eval.run import evaluate
+
+    res = evaluate(same_sun.root, ["xfeat", "xfeat+lightglue"], tmp_path / "ev",
+                   EvalConfig(split=None, progress=False, plots=False, report=False))
+    assert res.methods == ["xfeat", "xfeat+lightglue"]
+    assert not any(r["error"] for r in res.rows) and len(res.rows) == 2 * len(same_sun.pairs)
+    files = sorted(p.name for p in (tmp_path / "ev" / "features").rglob("*.h5"))
+    assert files == ["xfeat.h5"]
+    by = {m: [r for r in res.rows if r["method"] == m] for m in res.methods}
+    assert [r["n_matches"] for r in by["xfeat"]] != [r["n_matches"] for r in by["xfeat+lightglue"]]
+    cfg = json.loads(res.config_json.read_text())["methods"]
+    assert cfg["xfeat"]["match_method"] == "nn" and cfg["xfeat+lightglue"]["match_method"] == "lightglue"
