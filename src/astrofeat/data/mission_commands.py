@@ -33,6 +33,7 @@ def prepare_cmd(
     sec. IV-B pairs. Every rejected file is listed in OUT/rejected.csv with its reason."""
     from astrofeat.data.pairing import PairingConfig
     from astrofeat.data.prepare import PrepareConfig, prepare
+    from astrofeat.lock import output_lock
 
     if download:
         from astrofeat.data.download import download_listing
@@ -45,7 +46,8 @@ def prepare_cmd(
     cfg = PrepareConfig(body=body, shape=str(shape) if shape else None, shape_units=shape_units,
                         dataset_radius=dataset_radius, upright=upright, val_fraction=val_fraction, seed=seed, name=name,
                         pairing=PairingConfig(min_correspondences=min_corr, seed=seed))
-    s = prepare(input_dir, out, cfg)
+    with output_lock(out, "prepare"):
+        s = prepare(input_dir, out, cfg)
     typer.echo(f"{out}: {s['images']} images ({s['with_geometry']} with geometry), {s['pairs']} pairs, "
                f"{s['rejected']} files rejected")
     for reason, n in s["rejected_by_reason"].items():
@@ -66,7 +68,11 @@ def import_navex_cmd(
     """Import the paper's published dataset layout."""
     from astrofeat.data.imports.navex import import_navex
 
-    s = import_navex(src, out, name=name, split=split, geometry_units=geometry_units, pose_convention=pose_convention)
+    from astrofeat.lock import output_lock
+
+    with output_lock(out, "import navex"):
+        s = import_navex(src, out, name=name, split=split, geometry_units=geometry_units,
+                         pose_convention=pose_convention)
     typer.echo(f"{out}: {s['images']} images, {s['pairs']} pairs, {len(s['skipped'])} items skipped")
     for what, why in s["skipped"]:
         typer.echo(f"  skipped {what}: {why}", err=True)
@@ -82,7 +88,10 @@ def import_hpatches_cmd(
     from astrofeat.data.format import summary
     from astrofeat.data.hpatches import import_hpatches
 
-    import_hpatches(src, out, name=name)
+    from astrofeat.lock import output_lock
+
+    with output_lock(out, "import hpatches"):
+        import_hpatches(src, out, name=name)
     s = summary(out)
     typer.echo(json.dumps({"images": s["images"], "pairs": s["pairs"]}))
 

@@ -68,12 +68,14 @@ def extract_cmd(
     from astrofeat.deploy.api import make_extractor
     from astrofeat.deploy.extract import detect_config, extract_to_file
     from astrofeat.deploy.inputs import collect_images
+    from astrofeat.lock import file_lock
 
     images = collect_images(inputs, root)
     cfg = detect_config(top_k, density, threshold, pyramid, detect or [])
     extractor = make_extractor(model, cfg, threads)
-    summary = extract_to_file(images, extractor, out, overwrite=overwrite, progress=not no_progress, limit=limit,
-                              echo=lambda m: typer.echo(m, err=True))
+    with file_lock(out, "extract"):
+        summary = extract_to_file(images, extractor, out, overwrite=overwrite, progress=not no_progress, limit=limit,
+                                  echo=lambda m: typer.echo(m, err=True))
     for line in summary.lines():
         typer.echo(line)
     if summary.stopped.startswith("signal"):

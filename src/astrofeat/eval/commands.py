@@ -26,13 +26,15 @@ def evaluate_cmd(
     from astrofeat.config import load_config
     from astrofeat.eval.config import EvalConfig
     from astrofeat.eval.run import evaluate
+    from astrofeat.lock import output_lock
 
     cli = [f"split={'null' if split in (None, 'all') else split}", f"detect.pyramid={str(pyramid).lower()}",
            f"overwrite={str(overwrite).lower()}", f"progress={str(not no_progress).lower()}"]
     if max_pairs is not None:
         cli.append(f"max_pairs={max_pairs}")
     cfg = load_config(EvalConfig, config, [*cli, *(overrides or [])])
-    result = evaluate(dataset, list(method), out, cfg, echo=lambda m: typer.echo(m, err=True))
+    with output_lock(out, "evaluate"):
+        result = evaluate(dataset, list(method), out, cfg, echo=lambda m: typer.echo(m, err=True))
     typer.echo(result.summary_md.read_text().split("\n## All metrics")[0].rstrip())
     typer.echo(f"\nper-pair results: {result.csv}")
     typer.echo(f"report: {result.report or '(disabled)'}")

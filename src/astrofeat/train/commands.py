@@ -22,6 +22,9 @@ def train_cmd(
 
     Under torchrun (WORLD_SIZE > 1) each process trains on its own GPU with DistributedDataParallel.
     """
+    from contextlib import nullcontext
+
+    from astrofeat.lock import output_lock
     from astrofeat.train.config import load_train_config
     from astrofeat.train.loop import train
 
@@ -39,10 +42,12 @@ def train_cmd(
     cfg = load_train_config(config, overrides)
     if out is None:
         out = Path("runs") / config.stem
-    if not resume and (out / "last").exists():
-        raise typer.BadParameter(f"{out} already holds a run; pass --resume to continue it or choose another --out",
-                                 param_hint="--out")
-    summary = train(cfg, out, resume=resume, until=stop_after)
+    # one writer per run folder; under torchrun only rank 0 writes, so only it takes the lock
+    with output_lock(out, "train") if int(os.environ.get("RANK", "0")) == 0 else nullcontext():
+        if not resume and (out / "last").exists():
+            raise typer.BadParameter(f"{out} already holds a run; pass --resume to continue it or choose another "
+                                     f"--out", param_hint="--out")
+        summary = train(cfg, out, resume=resume, until=stop_after)
     if int(os.environ.get("RANK", "0")) != 0:
         return
     best = summary["best"]

@@ -37,6 +37,7 @@ def run_cmd(
 ) -> None:
     """Run a search: each trial trains at a point of the space and reports validation every r0 steps."""
     from astrofeat.tune.config import CONFIG_FILE, load_search_config
+    from astrofeat.lock import output_lock
     from astrofeat.tune.search import run_search
 
     ov = list(overrides or [])
@@ -51,7 +52,8 @@ def run_cmd(
     cfg = load_search_config(config, ov)
     # a SIGTERM (scheduler pre-emption, kill) ends the search like Ctrl-C: Ray is shut down, state kept
     signal.signal(signal.SIGTERM, lambda *_: signal.raise_signal(signal.SIGINT))
-    results = run_search(cfg, out, resume=resume)
+    with output_lock(out, "tune"):
+        results = run_search(cfg, out, resume=resume)
     done = [t for t in results if t["status"] == "TERMINATED"]
     failed = [t for t in results if t["status"] == "ERROR"]
     scored = [t for t in results if t["score"] is not None]

@@ -37,6 +37,7 @@ def render_cmd(
     progress: bool = typer.Option(True, help="show a progress bar"),
 ) -> None:
     """Render georeferenced image pairs of a small body with exact correspondences (sec. IV-B, IV-C)."""
+    from astrofeat.lock import output_lock
     from astrofeat.world.job import RenderConfig, parse_seeds, render_dataset
 
     cfg = RenderConfig(
@@ -46,7 +47,8 @@ def render_cmd(
         close_up=close_up, upright=upright, flow=flow, backplanes=backplanes, split_val=split_val,
         workers=workers, address=address or None, progress=progress,
     )
-    root = render_dataset(out, cfg)
+    with output_lock(out, "render"):
+        root = render_dataset(out, cfg)
     typer.echo(f"{root}: {cfg.pairs} pairs")
     typer.echo(f"contact sheet: {root / 'contact_sheet.png'}")
 
