@@ -1,6 +1,12 @@
-"""Atomic file writes and image I/O: a file either exists complete or not at all."""
+"""Atomic file writes and image I/O: a file either exists complete or not at all.
+
+A write that fails (full disk, I/O error, read-only folder) raises :class:`OutputError`, an
+``OSError`` whose message names the file, and leaves the previous version of the file, if any,
+in place: nothing half-written is ever visible under the real name.
+"""
 from __future__ import annotations
 
+import errno as _errno
 import io as _io
 import os
 import tempfile
@@ -18,20 +24,50 @@ def _umask() -> int:
 _MODE = 0o666 & ~_umask()  # mkstemp creates files 0600; give them the mode open() would
 
 
-def _atomic(path: Path, write) -> Path:
+class OutputError(OSError):
+    """An output that could not be written; ``str()`` names the file and the reason."""
+
+    def __str__(self) -> str:
+        return self.strerror or super().__str__()
+
+
+def output_error(path: str | Path, e: OSError, what: str = "cannot write") -> OutputError:
+    """``e`` as an :class:`OutputError` naming ``path`` (same errno), with advice for a full disk."""
+    reason = e.strerror or str(e)
+    hint = "; free some space and run the same command again" if e.errno in (_errno.ENOSPC, _errno.EDQUOT) else ""
+    return OutputError(e.errno, f"{path}: {what} ({reason}){hint}")
+
+
+def _atomic(path: Path, write, exclusive: bool = False) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise output_error(path, e) from None
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
         os.chmod(tmp, _MODE)
-        os.replace(tmp, path)
-    except BaseException:
+        if exclusive:
+            try:
+                os.link(tmp, path)  # fails with FileExistsError when path exists; never replaces it
+            except OSError as e:
+                if e.errno not in (_errno.EPERM, _errno.EOPNOTSUPP, _errno.ENOTSUP):
+                    raise
+                # no hard links on this filesystem: an exclusive create is still exclusive, if not atomic
+                with open(tmp, "rb") as src, open(path, "xb") as dst:
+                    dst.write(src.read())
+            os.unlink(tmp)
+        else:
+            os.replace(tmp, path)
+    except BaseException as e:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(e, OSError) and not isinstance(e, (FileExistsError, OutputError)):
+            raise output_error(path, e) from None
         raise
     return path
 
@@ -42,6 +78,15 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_create_text(path: str | Path, text: str) -> Path:
+    """Create ``path`` complete with ``text`` only if it does not exist; ``FileExistsError`` if it does.
+
+    Of several processes creating the same file at once exactly one succeeds (a hard link of the
+    finished temporary file, which no filesystem lets two processes make under one name).
+    """
+    return _atomic(Path(path), lambda f: f.write(text.encode("utf-8")), exclusive=True)
 
 
 def atomic_save_npz(path: str | Path, compressed: bool = True, **arrays: np.ndarray) -> Path:

@@ -26,7 +26,7 @@ from typing import Iterator
 import numpy as np
 
 from astrofeat.data.format import DatasetInfo, DatasetWriter, ImageRecord, PairRecord, flow_relpath
-from astrofeat.io import atomic_write_text
+from astrofeat.io import atomic_create_text, atomic_write_text
 
 JOB_VERSION = 1
 STATE_DIR = ".render"
@@ -96,9 +96,29 @@ class RenderConfig:
         need(0 <= self.min_correspondences < 1, f"min_correspondences must be in [0, 1), got {self.min_correspondences}")
         need(self.workers >= 1, f"workers must be >= 1, got {self.workers}")
         need(self.max_tries >= 1, f"max_tries must be >= 1, got {self.max_tries}")
+        # numpy's SeedSequence takes non-negative seeds only; say which option is wrong before any file is written
+        need(isinstance(self.seed, (int, np.integer)) and self.seed >= 0,
+             f"seed (--seed) must be a non-negative integer, got {self.seed!r}")
         self.body_seeds = [int(s) for s in self.body_seeds] or [int(self.seed)]
+        need(all(s >= 0 for s in self.body_seeds), f"body_seeds (--body-seeds) must be non-negative, got {self.body_seeds}")
         self.view_change_deg = tuple(float(v) for v in self.view_change_deg)
         self.scenario()  # validate the scenario fields now, with their own messages
+        self.check_sources()
+
+    def check_sources(self) -> None:
+        """Resolve the camera and the body spec now (cheap: no mesh is built), so that a typo fails
+        before the job writes its config and the corrected command is not refused as a different config."""
+        from astrofeat.world.camera import make_camera
+        from astrofeat.world.shape import check_body_spec
+
+        try:
+            make_camera(self.camera, self.size, self.size)
+        except ValueError as e:
+            raise ValueError(f"render config: camera (--camera): {e}") from None
+        try:
+            check_body_spec(self.body)
+        except (ValueError, FileNotFoundError) as e:
+            raise ValueError(f"render config: body (--body): {e}") from None
 
     def scenario(self):
         from astrofeat.world.scenario import ScenarioConfig
@@ -307,17 +327,27 @@ def _finished(out: Path, index: int) -> dict | None:
 # --- the job -----------------------------------------------------------------------------------
 
 def _check_state(out: Path, cfg: RenderConfig) -> None:
-    """Refuse to mix outputs of different configs in one folder."""
+    """Refuse to mix outputs of different configs in one folder.
+
+    The config is created exclusively (complete, and only if absent): of two jobs starting together
+    into one folder exactly one creates it and the other compares against it, so they cannot both
+    pass the check with different configs (the CLI also holds the folder lock, :mod:`astrofeat.lock`).
+    """
     p = out / STATE_DIR / "config.json"
     fp = cfg.fingerprint()
-    if p.is_file():
+    try:
+        atomic_create_text(p, json.dumps(fp, indent=2, sort_keys=True) + "\n")
+        return
+    except FileExistsError:
+        pass
+    try:
         old = json.loads(p.read_text())
-        if old != fp:
-            diff = sorted(k for k in set(old) | set(fp) if old.get(k) != fp.get(k))
-            raise ValueError(f"{out}: was rendered with a different config (differs in {', '.join(diff)}); "
-                             f"render into a new folder or delete {out}")
-    else:
-        atomic_write_text(p, json.dumps(fp, indent=2, sort_keys=True) + "\n")
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{p}: unreadable render config ({e}); render into a new folder or delete {out}") from None
+    if old != fp:
+        diff = sorted(k for k in set(old) | set(fp) if old.get(k) != fp.get(k)) if isinstance(old, dict) else ["all"]
+        raise ValueError(f"{out}: was rendered with a different config (differs in {', '.join(diff)}); "
+                         f"render into a new folder or delete {out}")
 
 
 def _task(args) -> int:

@@ -324,6 +324,12 @@ def _resolve_spec(spec: str) -> tuple[str, str, dict]:
                      f"{sorted(SHIPPED_SHAPES)}, or a path to an .obj/.ply file")
 
 
+def check_body_spec(spec: str) -> str:
+    """The body name of ``spec``; raises ``ValueError`` / ``FileNotFoundError`` for a spec
+    :func:`make_body` would refuse, without building anything."""
+    return _resolve_spec(spec)[0]
+
+
 def make_body(spec: str, seed: int, detail_faces: int = 300_000, albedo_amplitude: float = 0.15, *,
               radius_m: float = 250.0, relief: float = 1.0, cache: bool = True,
               cache_dir: str | Path | None = None) -> Body:
