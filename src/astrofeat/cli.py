@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import os
 import sys
 
 import typer
@@ -40,4 +41,10 @@ def main() -> None:
         if "--debug" in sys.argv:
             raise
         typer.echo(f"error: {e}", err=True)
+        cache = sys.modules.get("astrofeat.eval.cache")
+        if cache is not None and cache.ABANDONED:
+            # an HDF5 write failed: leave now, before HDF5's cleanup touches that file again and crashes
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(2)
         sys.exit(2)

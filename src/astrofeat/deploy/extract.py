@@ -80,12 +80,42 @@ def extract_to_file(images: Sequence[ImageInput], extractor, out: str | Path, ov
     """Extract features of ``images`` with ``extractor`` into the hloc-layout file ``out``.
 
     Images already in the file are skipped (resume). ``limit``: stop after this many new images.
-    ``echo`` receives one line per failed image as it happens (default: stderr).
+    ``echo`` receives one line per failed image as it happens (default: stderr). A file this call
+    created is removed again when no image could be written into it.
     """
-    from astrofeat.io import read_image
-
     echo = echo or (lambda m: print(m, file=sys.stderr))
     t0 = time.perf_counter()
+    created = not Path(out).exists()
+    try:
+        summary = _extract_into(images, extractor, out, overwrite, progress, limit, echo)
+    finally:
+        # a file this run created and filled with nothing (every image failed, or no room for the first)
+        # would only look like a started extraction
+        if created and _holds_no_features(Path(out)):
+            Path(out).unlink(missing_ok=True)
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _holds_no_features(path: Path) -> bool:
+    from astrofeat.eval.cache import ABANDONED
+
+    if not path.is_file():
+        return False
+    if any(Path(p).resolve() == path.resolve() for p, _ in ABANDONED):  # never reopen a file HDF5 failed on
+        return False
+    try:
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            return not any(k != ".staging" for k in f.keys())
+    except OSError:
+        return False
+
+
+def _extract_into(images, extractor, out, overwrite, progress, limit, echo) -> ExtractSummary:
+    from astrofeat.io import read_image
+
     with AtomicFeatureFile(out, extractor.config(), overwrite=overwrite) as ff, _StopFlag() as stop:
         todo = [im for im in images if im.name not in ff]
         summary = ExtractSummary(Path(out), len(images), 0, len(images) - len(todo))
@@ -117,7 +147,6 @@ def extract_to_file(images: Sequence[ImageInput], extractor, out: str | Path, ov
         finally:
             if bar is not None:
                 bar.close()
-    summary.seconds = time.perf_counter() - t0
     return summary
 
 

@@ -2,10 +2,12 @@
 
 Each image's group is built under a hidden staging group (:data:`STAGING`), complete with every
 dataset, and only then linked under its real name with one HDF5 link move and flushed to disk, the
-HDF5 equivalent of write-to-temp-then-rename. A process killed while writing leaves at most a
-staged group, which the next open deletes; a group under an image's name is always complete, so a
-resumed run can trust "name in file" to mean "done". Image names may contain ``/`` (``sub/a.png``):
-they become nested groups, as in hloc, and ``f[name]`` reads them back.
+HDF5 equivalent of write-to-temp-then-rename (the staged write itself lives in
+:class:`~astrofeat.eval.cache.FeatureFile`, which evaluation's caches share). A process killed while
+writing leaves at most a staged group, which the next open deletes; a group under an image's name is
+always complete, so a resumed run can trust "name in file" to mean "done". Image names may contain
+``/`` (``sub/a.png``): they become nested groups, as in hloc, and ``f[name]`` reads them back. A full
+disk is refused before HDF5 writes anything (:func:`~astrofeat.eval.cache.reserve_space`).
 
 What HDF5 does not promise: if the process dies in the middle of HDF5's own metadata write (a
 window of microseconds per image) the file can be unreadable; reopening then fails with a message
@@ -14,20 +16,14 @@ that says so and ``--overwrite`` starts again.
 from __future__ import annotations
 
 
-from astrofeat.eval.cache import FeatureFile, write_group
+from astrofeat.eval.cache import STAGING, FeatureFile
 from astrofeat.features import Features
 
-STAGING = ".staging"  # group names never start with '.' in hloc files (image paths do not either)
+__all__ = ["AtomicFeatureFile", "STAGING"]
 
 
 class AtomicFeatureFile(FeatureFile):
-    """:class:`~astrofeat.eval.cache.FeatureFile` whose :meth:`write` is all-or-nothing per image."""
-
-    def __init__(self, path, config: dict, overwrite: bool = False):
-        super().__init__(path, config, overwrite)
-        if STAGING in self._h5:  # left over from a killed run: never linked, so never counted as done
-            del self._h5[STAGING]
-            self._h5.flush()
+    """:class:`~astrofeat.eval.cache.FeatureFile` for image names that are paths (nested groups)."""
 
     def __contains__(self, name: str) -> bool:
         return not name.startswith(STAGING) and super().__contains__(name)
@@ -50,19 +46,4 @@ class AtomicFeatureFile(FeatureFile):
         scales (N,), image_size (2,) = width, height) and flush; replaces an existing one."""
         if not name or name.startswith(STAGING) or name.startswith("/"):
             raise ValueError(f"{self.path}: invalid image name {name!r}")
-        stage = self._h5.require_group(STAGING)
-        tmp = f"{len(stage)}"
-        if tmp in stage:
-            del stage[tmp]
-        g = stage.create_group(tmp)
-        write_group(g, features)
-        self._h5.flush()  # the data is on disk before the name points at it
-        if name in self._h5:
-            del self._h5[name]
-        self._h5.move(f"{STAGING}/{tmp}", name)
-        self._h5.flush()
-
-    def close(self) -> None:
-        if self._h5 is not None and STAGING in self._h5 and len(self._h5[STAGING]) == 0:
-            del self._h5[STAGING]
-        super().close()
+        super().write(name, features)

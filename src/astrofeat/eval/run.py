@@ -112,9 +112,11 @@ def extract_features(ds: PairDataset, image_ids: list[str], extractor, path: Pat
                 if img.shape != (rec.height, rec.width):
                     raise DatasetError(f"{ds.image_path(iid)}: size {img.shape[1]}x{img.shape[0]} but images.csv "
                                        f"says {rec.width}x{rec.height}")
-                ff.write(iid, extractor.extract(img))
+                features = extractor.extract(img)
             except (OSError, ValueError, RuntimeError) as e:  # RuntimeError: a network failing on this input
                 errors[iid] = str(e)
+                continue
+            ff.write(iid, features)  # a full disk is the run's error, not this image's
     return errors
 
 
