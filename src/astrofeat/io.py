@@ -130,3 +130,20 @@ def read_image(path: str | Path, dtype=np.uint8) -> np.ndarray:
     if img.ndim == 3:
         img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
     return img
+
+
+def canonical_safetensors(data: bytes) -> bytes:
+    """``data`` (a safetensors file) with its JSON header re-serialised with sorted keys.
+
+    safetensors keeps ``__metadata__`` in a hash map, so its key order, and the file's sha256,
+    changes from one process to the next for equal weights. Offsets in the header are relative to
+    the data section, which is left as it is; only the header's length and padding change.
+    """
+    import json
+    import struct
+
+    (n,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8:8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode("utf-8")
+    text += b" " * (-(8 + len(text)) % 8)  # the data section stays 8-byte aligned, as safetensors writes it
+    return struct.pack("<Q", len(text)) + text + data[8 + n:]

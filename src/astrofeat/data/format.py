@@ -175,6 +175,44 @@ class DatasetInfo:
     version: int = FORMAT_VERSION
 
 
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+# key -> (what it must be, test); format and version are checked first, with their own messages
+_INFO_SCHEMA = {
+    "name": ("a string", lambda v: isinstance(v, str)),
+    "creator": ("a string", lambda v: isinstance(v, str)),
+    "num_images": ("a non-negative integer", lambda v: _is_int(v) and v >= 0),
+    "num_pairs": ("a non-negative integer", lambda v: _is_int(v) and v >= 0),
+    "cameras": ("an object of camera objects by name", lambda v: isinstance(v, dict) and all(
+        isinstance(k, str) and isinstance(c, dict) for k, c in v.items())),
+}
+_INFO_OPTIONAL = {
+    "seed": ("an integer or null", lambda v: v is None or _is_int(v)),
+    "extra": ("an object", lambda v: isinstance(v, dict)),
+}
+
+
+def check_info(d, meta: Path) -> None:
+    """Raise :class:`DatasetError` naming ``meta`` and the key for the first key of ``dataset.json``
+    that is missing or of the wrong type (docs/dataset-format.md, "dataset.json")."""
+    if not isinstance(d, dict):
+        raise DatasetError(f"{meta}: expected a JSON object, got {type(d).__name__}")
+    if d.get("format") != FORMAT_NAME:
+        raise DatasetError(f"{meta}: format is {d.get('format')!r}, expected {FORMAT_NAME!r}")
+    if d.get("version") != FORMAT_VERSION:
+        raise DatasetError(f"{meta}: format version {d.get('version')!r}, this reader knows {FORMAT_VERSION}")
+    for key, (what, ok) in _INFO_SCHEMA.items():
+        if key not in d:
+            raise DatasetError(f"{meta}: required key {key!r} is missing (it must be {what})")
+        if not ok(d[key]):
+            raise DatasetError(f"{meta}: key {key!r} must be {what}, got {d[key]!r:.80}")
+    for key, (what, ok) in _INFO_OPTIONAL.items():
+        if key in d and not ok(d[key]):
+            raise DatasetError(f"{meta}: key {key!r} must be {what}, got {d[key]!r:.80}")
+
+
 class DatasetWriter:
     """Writes a pair dataset. Files go in atomically one by one; :meth:`finish` writes the indices last,
     so a dataset without ``dataset.json`` is recognisably unfinished."""
@@ -222,12 +260,9 @@ class PairDataset:
             raise DatasetError(f"{meta}: not found (not a pair dataset, or its writer did not finish)")
         try:
             d = json.loads(meta.read_text())
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise DatasetError(f"{meta}: invalid JSON ({e})") from None
-        if d.get("format") != FORMAT_NAME:
-            raise DatasetError(f"{meta}: format is {d.get('format')!r}, expected {FORMAT_NAME!r}")
-        if d.get("version") != FORMAT_VERSION:
-            raise DatasetError(f"{meta}: format version {d.get('version')!r}, this reader knows {FORMAT_VERSION}")
+        check_info(d, meta)
         known = {f.name for f in fields(DatasetInfo)}
         self.info = DatasetInfo(**{k: v for k, v in d.items() if k in known})
         self.images: dict[str, ImageRecord] = {}

@@ -320,7 +320,10 @@ def summary_markdown(dataset: str, summary: list[dict], rule: str, messages: lis
         lines.append(f"| {s['method']} | {s['subset']} | {_fmt(s['m_score'], True)} | {_fmt(s['fail_rate'], True)} "
                      f"| {_fmt(s['orientation_p50_deg'])} | {_fmt(s['orientation_p85_deg'])} |")
     first = summary[0]["method"] if summary else None
-    counts = ", ".join(f"n_{s['subset']} = {s['pairs']}" for s in summary if s["method"] == first)
+    # n counts the pairs the table's numbers are means over: a pair with bad input was not scored
+    counts = ", ".join(f"n_{s['subset']} = {s['pairs'] - s['bad_input']}"
+                       + (f" ({s['bad_input']} not scored: bad input)" if s["bad_input"] else "")
+                       for s in summary if s["method"] == first)
     lines += ["", f"{counts} (subsets by {rule}).", "",
               "M-Score: mean over pairs of correct / possible matches, %. Fail %: pose failures (< 12 inliers "
               "under 5 px or orientation error > 20 deg) over pairs with a pose evaluation. Orientation error "

@@ -126,7 +126,7 @@ def save_checkpoint(model: DenseFeatureNet, path: str | Path, meta: dict | None 
     from safetensors.torch import save as st_save
 
     import astrofeat
-    from astrofeat.io import atomic_write_bytes, atomic_write_text
+    from astrofeat.io import atomic_write_bytes, atomic_write_text, canonical_safetensors
 
     name = getattr(model, "arch_name", "")
     arch = architecture(name)
@@ -138,8 +138,9 @@ def save_checkpoint(model: DenseFeatureNet, path: str | Path, meta: dict | None 
         raise ValueError(f"save_checkpoint: model config {type(model.config).__name__} is not {arch.schema.__name__}")
     path = Path(path)
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
-    weights = atomic_write_bytes(path / WEIGHTS_FILE, st_save(
-        state, metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION), "architecture": name}))
+    # sorted header: equal weights give equal bytes, so weights_sha256 identifies the weights
+    weights = atomic_write_bytes(path / WEIGHTS_FILE, canonical_safetensors(st_save(
+        state, metadata={"format": FORMAT, "format_version": str(FORMAT_VERSION), "architecture": name})))
     doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "architecture": name,
            "config": asdict(model.config), **{k: meta.get(k) for k in META_KEYS},
            "weights_sha256": _sha256(weights), "astrofeat_version": astrofeat.__version__,

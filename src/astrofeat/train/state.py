@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from astrofeat.io import atomic_write_bytes, atomic_write_text
+from astrofeat.io import atomic_write_bytes, atomic_write_text, canonical_safetensors
 
 STATE_FILE = "trainer_state.safetensors"
 STATE_JSON = "trainer_state.json"
@@ -65,7 +65,8 @@ def save_trainer_state(directory: str | Path, doc: dict, tensors: dict[str, Any]
     skeleton = _flatten("s", tensors, flat)
     header = {"format": FORMAT, "format_version": FORMAT_VERSION, "doc": doc, "skeleton": skeleton}
     directory = Path(directory)
-    path = atomic_write_bytes(directory / STATE_FILE, st_save(flat, metadata={"astrofeat": json.dumps(header)}))
+    path = atomic_write_bytes(directory / STATE_FILE,
+                              canonical_safetensors(st_save(flat, metadata={"astrofeat": json.dumps(header)})))
     atomic_write_text(directory / STATE_JSON, json.dumps(doc, indent=2, default=str) + "\n")
     return path
 

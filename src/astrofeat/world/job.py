@@ -335,11 +335,12 @@ def _check_state(out: Path, cfg: RenderConfig) -> None:
     """
     p = out / STATE_DIR / "config.json"
     fp = cfg.fingerprint()
-    try:
-        atomic_create_text(p, json.dumps(fp, indent=2, sort_keys=True) + "\n")
-        return
-    except FileExistsError:
-        pass
+    if not p.is_file():  # (a finished folder may be read-only: only create when absent)
+        try:
+            atomic_create_text(p, json.dumps(fp, indent=2, sort_keys=True) + "\n")
+            return
+        except FileExistsError:
+            pass
     try:
         old = json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -406,6 +407,17 @@ def assign_splits(n: int, seed: int, split_val: float) -> list[str]:
     return splits
 
 
+def _indices_current(out: Path, cfg: RenderConfig) -> bool:
+    """Whether ``out`` already holds the indices of this config's finished pairs."""
+    try:
+        d = json.loads((out / "dataset.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return (isinstance(d, dict) and d.get("num_pairs") == cfg.pairs and isinstance(d.get("extra"), dict)
+            and d["extra"].get("render") == cfg.fingerprint()
+            and (out / "images.csv").is_file() and (out / "pairs.csv").is_file())
+
+
 def render_dataset(out: str | Path, cfg: RenderConfig, contact_sheet: bool = True) -> Path:
     """Render ``cfg.pairs`` pairs into the dataset folder ``out`` (resuming a killed run) and
     write its indices; returns ``out``. Writes ``out/contact_sheet.png`` unless told not to."""
@@ -438,6 +450,8 @@ def render_dataset(out: str | Path, cfg: RenderConfig, contact_sheet: bool = Tru
         if rec is None:
             raise RuntimeError(f"{_state_path(out, i)}: pair {i} did not finish")
         records.append(rec)
+    if not pending and _indices_current(out, cfg) and (not contact_sheet or (out / "contact_sheet.png").is_file()):
+        return out  # a re-run of a finished render writes nothing (it may be a read-only copy)
     splits = assign_splits(cfg.pairs, cfg.seed, cfg.split_val)
     images: list[ImageRecord] = []
     pairs: list[PairRecord] = []
