@@ -298,8 +298,8 @@ def test_rejected_render_options_write_nothing(tmp_path, option, value, named):
     out = tmp_path / "ds"
     args = ["render", "--pairs", "1", *RENDER]
     res = cli(*args, option, value, out)
-    assert_clean_error(res, named, value)
     assert not (out / ".render" / "config.json").exists()
+    assert_clean_error(res, named, value)
     if option == "--camera":  # the corrected command is not refused as a different config
         res = cli(*args, out)
         assert res.returncode == 0, res.stderr
