@@ -217,8 +217,8 @@ def test_evaluate_on_a_full_disk_names_the_file(dataset, tmpfs):
     out = mnt / "ev"
     res = cli("evaluate", dataset, "-m", "rootsift", "--split", "all", "-o", out, "--no-progress")
     assert_clean_error(res, "No space left on device", str(out))
-    assert not list(out.rglob("*.h5")) or all(_h5_groups(p) == {} or ".staging" not in _h5_groups(p)
-                                               for p in out.rglob("*.h5"))
+    for h5 in out.rglob("*.h5"):  # whatever cache was started holds complete groups only
+        assert ".staging" not in _h5_groups(h5)
 
 
 def test_atomic_write_on_a_full_disk_names_the_file_and_keeps_the_old_one(tmpfs):
