@@ -185,8 +185,9 @@ _INFO_SCHEMA = {
     "creator": ("a string", lambda v: isinstance(v, str)),
     "num_images": ("a non-negative integer", lambda v: _is_int(v) and v >= 0),
     "num_pairs": ("a non-negative integer", lambda v: _is_int(v) and v >= 0),
-    "cameras": ("an object of camera objects by name", lambda v: isinstance(v, dict) and all(
-        isinstance(k, str) and isinstance(c, dict) for k, c in v.items())),
+    # a camera is an object of its model's fields, or (astrofeat prepare) a one-line description
+    "cameras": ("an object of cameras by name", lambda v: isinstance(v, dict) and all(
+        isinstance(c, (dict, str)) for c in v.values())),
 }
 _INFO_OPTIONAL = {
     "seed": ("an integer or null", lambda v: v is None or _is_int(v)),
