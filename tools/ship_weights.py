@@ -48,6 +48,13 @@ def main() -> None:
     teacher = args.teacher if (meta["data"] or {}).get("teacher") else None
     meta["data"] = {"datasets": [c.split()[-1] for c in render], "render_commands": render,
                     "teacher": teacher, "bodies": bodies}
+    init = (meta["training"] or {}).get("config", {}).get("train", {}).get("init") or ""
+    start = None
+    if init:
+        from astrofeat.models.peers import WEIGHTS
+
+        start = {"init": init, **(WEIGHTS[init].provenance() if init in WEIGHTS else {})}
+        meta["data"]["start_weights"] = start
     meta["notes"] = args.notes
     dest = SHIPPED_DIR / args.name
     save_checkpoint(model, dest, meta)
@@ -71,6 +78,11 @@ def main() -> None:
         *[f"      {c}" for c in render], ""]
     if teacher:
         lines.append(f"- teacher: {teacher} (eq. 13 distillation)")
+    if start:
+        what = (f"the pretrained peer `{init}`: {start['source']}; file `{start['file']}` of the "
+                f"{start['distribution']} {start['version']} wheel, licence {start['licence']}, sha256 "
+                f"`{start['sha256']}`" if "sha256" in start else f"`{init}`")
+        lines.append(f"- start weights (`train.init`): {what}")
     lines += ["", "## Validation during training (deterministic val crops of the training datasets' val split)", ""]
     if val:
         keys = [k for k in val[0] if k != "step"]
