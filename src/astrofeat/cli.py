@@ -48,3 +48,7 @@ def main() -> None:
             sys.stderr.flush()
             os._exit(2)
         sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -35,8 +35,19 @@ def render_cmd(
     workers: int = typer.Option(1, help="local worker processes"),
     address: str = typer.Option("", help="Ray cluster address (auto, ray://..., or local)"),
     progress: bool = typer.Option(True, help="show a progress bar"),
+    sequence: str = typer.Option("", help="render a trajectory instead of pairs: orbit, approach or flyby"),
+    frames: int = typer.Option(60, help="--sequence: number of frames"),
+    spin: float = typer.Option(50.0, help="--sequence: degrees the body turns about its spin axis over the sequence"),
+    arc: float = typer.Option(30.0, help="--sequence: orbit / flyby arc in degrees"),
+    inclination: float = typer.Option(30.0, help="--sequence: orbit inclination to the equator, degrees"),
+    phase: float = typer.Option(35.0, help="--sequence: phase angle at the middle frame, degrees"),
+    range_start: float = typer.Option(0.0, help="--sequence: orbit radius / approach start, body radii (0: auto)"),
+    range_end: float = typer.Option(0.0, help="--sequence: approach end / flyby closest approach, body radii (0: auto)"),
+    dt: float = typer.Option(60.0, help="--sequence: seconds between frames"),
+    keyframe_step: int = typer.Option(5, help="--sequence: pairs.csv also holds pairs (i, i + step)"),
 ) -> None:
-    """Render georeferenced image pairs of a small body with exact correspondences (sec. IV-B, IV-C)."""
+    """Render georeferenced image pairs of a small body with exact correspondences (sec. IV-B, IV-C), or
+    with --sequence a time-ordered trajectory around the spinning body under a fixed Sun."""
     from astrofeat.lock import output_lock
     from astrofeat.world.job import RenderConfig, parse_seeds, render_dataset
 
@@ -47,6 +58,16 @@ def render_cmd(
         close_up=close_up, upright=upright, flow=flow, backplanes=backplanes, split_val=split_val,
         workers=workers, address=address or None, progress=progress,
     )
+    if sequence:
+        from astrofeat.world.sequence import SequenceConfig, render_sequence
+
+        seq = SequenceConfig(kind=sequence, frames=frames, dt_s=dt, spin_deg=spin, arc_deg=arc,
+                             range_start=range_start, range_end=range_end, inclination_deg=inclination,
+                             phase_deg=phase, keyframe_step=keyframe_step)
+        with output_lock(out, "render"):
+            root = render_sequence(out, cfg, seq)
+        typer.echo(f"{root}: {seq.kind} of {seq.frames} frames ({root / 'sequence.csv'})")
+        return
     with output_lock(out, "render"):
         root = render_dataset(out, cfg)
     typer.echo(f"{root}: {cfg.pairs} pairs")

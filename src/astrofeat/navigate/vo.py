@@ -1,0 +1,414 @@
+"""Monocular visual odometry with an altimeter, the on-board view (issue 15).
+
+Each frame's features are matched to the current keyframe's; the relative motion comes from RANSAC
+on the essential matrix with the calibrated camera (OpenCV ``findEssentialMat`` + ``recoverPose``):
+
+    x_j = R x_k + t,   E = [t]_x R,   x_j^T K^-T E K^-1 x_k = 0   for matched pixels x_k <-> x_j
+
+``t`` is known up to scale. The inliers are triangulated with ``|t| = 1`` and the scale is the one that
+makes the surface depth on the boresight agree with the altimeter's range ``rho``: a plane is fitted
+to the triangulated points nearest the principal point and cut with the boresight ray, giving depth
+``lambda`` at unit baseline, so ``s_alt = rho / lambda`` (from frame j, and from keyframe k when its
+range is known; their geometric mean when both are). The keyframe's features also carry metric
+depths from the step that made it a keyframe; the median ratio of those to the new unit-baseline
+depths of the same features is ``s_map``, precise from step to step but drifting. The two are fused
+as a complementary filter, ``s = s_alt^w s_map^(1 - w)`` (``w = altimeter_weight``): the map keeps the
+scale smooth, the altimeter stops its drift (``s = s_alt`` after an initialisation, when there is no
+map). Poses are chained as world -> camera:
+
+    R_j = R R_k,   t_j = R t_k + s t                 (world = the first keyframe's camera frame)
+
+Keyframes: a frame becomes the next keyframe when the median image motion of its inliers reaches
+``keyframe_motion`` of the image width, or its inlier count drops under ``keyframe_inlier_ratio``
+of the keyframe's first match. States per frame: ``init`` (the first keyframe: the world origin),
+``tracked``, ``keyframe``, ``lost`` (no pose: bad input, too few matches or inliers, a failed
+scale) and ``reinit``: after ``reinit_after`` consecutive lost frames the next usable frame starts a
+new segment, its pose predicted at constant velocity from the last two registered frames, flagged,
+and not counted as registered (it is a guess, not a measurement).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from astrofeat.features import Features
+
+STATES = ("init", "tracked", "keyframe", "lost", "reinit")
+REGISTERED = ("init", "tracked", "keyframe")
+
+
+@dataclass
+class VOConfig:
+    """Visual odometry settings (module docstring).
+
+    ransac_px: Sampson-distance threshold of the essential-matrix RANSAC, pixels. confidence: RANSAC's.
+    min_matches, min_inliers: a frame with fewer is lost. min_inlier_ratio: inliers / matches below it
+    is lost too (the matches are mostly wrong). keyframe_motion: median inlier image motion, as a
+    fraction of the width, that makes a keyframe. keyframe_inlier_ratio: see module docstring.
+    reinit_after: consecutive lost frames before re-initialisation. scale_points: triangulated points
+    nearest the principal point in the altimeter plane fit. scale_radius: they must lie within this
+    fraction of the image's smaller side of it. min_triangulation_deg: inliers seen under a smaller
+    angle are too short-baseline for the scale. altimeter_weight: weight ``w`` of the altimeter in the
+    fused scale ``s = s_alt^w s_map^(1 - w)`` (module docstring).
+    """
+
+    ransac_px: float = 1.0
+    confidence: float = 0.999
+    min_matches: int = 20
+    min_inliers: int = 15
+    min_inlier_ratio: float = 0.2
+    keyframe_motion: float = 0.03
+    keyframe_inlier_ratio: float = 0.6
+    reinit_after: int = 3
+    scale_points: int = 12
+    scale_radius: float = 0.3
+    min_triangulation_deg: float = 0.05
+    altimeter_weight: float = 0.2
+
+    def __post_init__(self) -> None:
+        for name in ("ransac_px", "keyframe_motion", "scale_radius"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"vo config: {name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.confidence < 1:
+            raise ValueError(f"vo config: confidence must be in (0, 1), got {self.confidence}")
+        if self.min_inliers < 5 or self.min_matches < 5:
+            raise ValueError("vo config: min_inliers and min_matches must be >= 5 (the five-point solver)")
+        if self.reinit_after < 1 or self.scale_points < 3:
+            raise ValueError("vo config: reinit_after must be >= 1 and scale_points >= 3")
+
+
+@dataclass
+class FrameInput:
+    """One frame for VO: its id, features (None when the frame is unusable, with ``problem`` saying why)
+    and the altimeter range (metres, NaN when none)."""
+
+    id: str
+    features: Features | None
+    altimeter_m: float = float("nan")
+    problem: str | None = None
+
+
+@dataclass
+class FrameResult:
+    """VO outcome of one frame. R (3, 3), t (3,): world -> camera (``x_cam = R x_w + t``), None when lost.
+
+    keyframe: the id of the keyframe it was matched to. segment: index of the tracking segment
+    (a re-initialisation starts a new one). reason: why it is lost or re-initialised."""
+
+    id: str
+    state: str
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    keyframe: str = ""
+    segment: int = 0
+    n_matches: int = 0
+    n_inliers: int = 0
+    motion_px: float = float("nan")
+    scale: float = float("nan")
+    reason: str = ""
+    inlier_matches: np.ndarray | None = field(default=None, repr=False)  # (M, 2) keyframe index, frame index
+
+    @property
+    def registered(self) -> bool:
+        return self.state in REGISTERED
+
+    @property
+    def centre(self) -> np.ndarray | None:
+        """Camera centre in the world frame ``-R^T t`` (3,), None when lost."""
+        return None if self.R is None else -self.R.T @ self.t
+
+
+def _plane_depth(P: np.ndarray) -> float:
+    """Depth on the boresight (camera z axis) of the least-squares plane through ``P (M, 3)`` (camera
+    frame): with unit normal ``n`` and centroid ``c``, ``n . (lambda e_z) = n . c`` so
+    ``lambda = n . c / n_z``; the median depth when the plane is near edge-on or ill-defined."""
+    c = P.mean(axis=0)
+    _, S, Vt = np.linalg.svd(P - c)
+    n = Vt[2]
+    if len(P) >= 3 and S[1] > 1e-9 * max(S[0], 1e-300) and abs(n[2]) > 0.2:
+        lam = float(n @ c / n[2])
+        if lam > 0:
+            return lam
+    return float(np.median(P[:, 2]))
+
+
+def boresight_depth(P: np.ndarray, uv: np.ndarray, K: np.ndarray, size: tuple[int, int], cfg: VOConfig) -> float:
+    """Depth of the surface on the boresight from triangulated points ``P (M, 3)`` (camera frame) seen at
+    pixels ``uv (M, 2)``: :func:`_plane_depth` of the ``cfg.scale_points`` nearest the principal point
+    within ``cfg.scale_radius`` of the smaller image side; NaN with fewer than 3 there."""
+    d = np.hypot(uv[:, 0] - K[0, 2], uv[:, 1] - K[1, 2])
+    near = np.argsort(d)[: cfg.scale_points]
+    near = near[d[near] <= cfg.scale_radius * min(size)]
+    if len(near) < 3:
+        return float("nan")
+    return _plane_depth(P[near])
+
+
+def sampson_px(E: np.ndarray, K: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    """Sampson distance (pixels) of matches ``p1, p2 (M, 2)`` to the epipolar geometry of ``E``:
+    with ``F = K^-T E K^-1`` and homogeneous ``x1, x2``,
+    ``d = (x2^T F x1)^2 / ((F x1)_1^2 + (F x1)_2^2 + (F^T x2)_1^2 + (F^T x2)_2^2)``, returned as ``sqrt(d)``."""
+    Ki = np.linalg.inv(K)
+    F = Ki.T @ E @ Ki
+    x1 = np.hstack([p1, np.ones((len(p1), 1))])
+    x2 = np.hstack([p2, np.ones((len(p2), 1))])
+    Fx1 = x1 @ F.T
+    Ftx2 = x2 @ F
+    num = (x2 * Fx1).sum(1) ** 2
+    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(num / den)
+
+
+def _skew3(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def refine_motion(R: np.ndarray, t: np.ndarray, K: np.ndarray, p1: np.ndarray, p2: np.ndarray,
+                  scale_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Refine ``x_2 = R x_1 + t`` (``|t| = 1``) on matches ``p1, p2 (M, 2)`` by minimising the signed Sampson
+    residuals ``x2^T F x1 / sqrt(|(F x1)_12|^2 + |(F^T x2)_12|^2)`` with ``F = K^-T [t]_x R K^-1`` under a
+    Huber loss of scale ``scale_px`` (scipy ``least_squares``, trust region). Parameters: a rotation vector
+    ``w`` (``R <- exp([w]_x) R``) and two tangent steps of ``t`` on the unit sphere (5 degrees of freedom)."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    Ki = np.linalg.inv(K)
+    x1 = np.hstack([p1, np.ones((len(p1), 1))])
+    x2 = np.hstack([p2, np.ones((len(p2), 1))])
+    t = t / np.linalg.norm(t)
+    a = np.eye(3)[int(np.argmin(np.abs(t)))]
+    e1 = np.cross(t, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(t, e1)
+
+    def unpack(q):
+        Rq = Rotation.from_rotvec(q[:3]).as_matrix() @ R
+        tq = t + q[3] * e1 + q[4] * e2
+        return Rq, tq / np.linalg.norm(tq)
+
+    def residuals(q):
+        Rq, tq = unpack(q)
+        F = Ki.T @ _skew3(tq) @ Rq @ Ki
+        Fx1 = x1 @ F.T
+        Ftx2 = x2 @ F
+        den = np.sqrt(Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2) + 1e-300
+        return (x2 * Fx1).sum(1) / den
+
+    sol = least_squares(residuals, np.zeros(5), loss="huber", f_scale=scale_px, x_scale=1e-3, max_nfev=200)
+    return unpack(sol.x)
+
+
+def relative_motion(kp_k: np.ndarray, kp_j: np.ndarray, K: np.ndarray, cfg: VOConfig):
+    """Essential-matrix RANSAC between matched pixels ``kp_k, kp_j (M, 2)``: ``(R, t, inliers)`` with
+    ``x_j = R x_k + t``, ``|t| = 1`` and ``inliers (M,)`` bool (Sampson distance under ``cfg.ransac_px``
+    and in front of both cameras), or None.
+
+    Two robust estimates are made, RANSAC and least median of squares (both OpenCV, five-point
+    solver), and the one with more inliers is kept: with a narrow field of view on a distant body the
+    five-point problem is nearly affine, and RANSAC was seen to stop at a wrong model that explains
+    ~40 % of exact correspondences within a pixel, where LMedS (valid under 50 % outliers) does not.
+    """
+    import cv2
+
+    p1 = np.ascontiguousarray(kp_k, np.float64)
+    p2 = np.ascontiguousarray(kp_j, np.float64)
+    best = None
+    for method, extra in ((cv2.RANSAC, {"threshold": cfg.ransac_px, "maxIters": 5000}), (cv2.LMEDS, {})):
+        try:
+            E, _ = cv2.findEssentialMat(p1, p2, K, method=method, prob=cfg.confidence, **extra)
+        except cv2.error:
+            continue
+        if E is None:
+            continue
+        for k in range(0, E.shape[0] - 2, 3):  # the solver may return several stacked solutions
+            Ek = E[k:k + 3]
+            inl = sampson_px(Ek, K, p1, p2) < cfg.ransac_px
+            if inl.sum() < 5:
+                continue
+            try:
+                _, R, t, mask = cv2.recoverPose(Ek, p1, p2, K, mask=inl.astype(np.uint8).reshape(-1, 1))
+            except cv2.error:
+                continue
+            good = mask.ravel() > 0
+            if best is None or good.sum() > best[2].sum():
+                best = (R, t.ravel() / max(np.linalg.norm(t), 1e-300), good)
+    if best is None:
+        return None
+    R, t, good = best
+    # nearly affine views leave the five-point solution loose within the threshold: refine on the inliers
+    R, t = refine_motion(R, t, K, p1[good], p2[good], cfg.ransac_px)
+    inl = sampson_px(_skew3(t) @ R, K, p1, p2) < cfg.ransac_px
+    # cheirality of the refined motion: both depths positive
+    P = triangulate(R, t, K, p1, p2)
+    inl &= np.isfinite(P).all(axis=1) & (P[:, 2] > 0) & ((P @ R.T + t)[:, 2] > 0)
+    return R, t, inl
+
+
+def triangulate(R: np.ndarray, t: np.ndarray, K: np.ndarray, kp_k: np.ndarray, kp_j: np.ndarray) -> np.ndarray:
+    """Points ``(M, 3)`` in keyframe k's camera frame from pixels ``kp_k, kp_j (M, 2)`` and the motion
+    ``x_j = R x_k + t`` (linear triangulation, ``cv2.triangulatePoints``); NaN at infinity."""
+    import cv2
+
+    P1 = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = K @ np.hstack([R, t.reshape(3, 1)])
+    X = cv2.triangulatePoints(P1, P2, np.asarray(kp_k, np.float64).T, np.asarray(kp_j, np.float64).T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        P = (X[:3] / X[3]).T
+    P[~np.isfinite(P).all(axis=1)] = np.nan
+    return P
+
+
+class VisualOdometry:
+    """Frame-by-frame VO (module docstring). ``match(f1, f2) -> (M, 2)`` matches two Features; K (3, 3);
+    size ``(width, height)``."""
+
+    def __init__(self, K: np.ndarray, size: tuple[int, int], match: Callable[[Features, Features], np.ndarray],
+                 cfg: VOConfig | None = None):
+        self.K = np.asarray(K, np.float64)
+        self.size = (int(size[0]), int(size[1]))
+        self.match = match
+        self.cfg = cfg or VOConfig()
+        self.results: list[FrameResult] = []
+        self._kf: tuple[FrameInput, FrameResult] | None = None
+        self._kf_matches = 0
+        self._kf_depth: np.ndarray | None = None  # (N_kf,) metric depth of the keyframe's features, NaN if none
+        self._lost_run = 0
+        self._segment = -1
+
+    # -- helpers
+    def _registered(self) -> list[tuple[int, FrameResult]]:
+        return [(i, r) for i, r in enumerate(self.results) if r.R is not None]
+
+    def _predict(self) -> tuple[np.ndarray, np.ndarray]:
+        """Constant-velocity pose for the next frame from the last two frames with a pose (identity
+        when there are none)."""
+        have = self._registered()
+        n = len(self.results)
+        if not have:
+            return np.eye(3), np.zeros(3)
+        i1, r1 = have[-1]
+        if len(have) < 2:
+            return r1.R.copy(), r1.t.copy()
+        i0, r0 = have[-2]
+        steps = (n - i1) / max(i1 - i0, 1)
+        from scipy.spatial.transform import Rotation
+
+        dR = Rotation.from_matrix(r1.R @ r0.R.T).as_rotvec()
+        R = Rotation.from_rotvec(dR * steps).as_matrix() @ r1.R
+        c0, c1 = r0.centre, r1.centre
+        c = c1 + (c1 - c0) * steps
+        return R, -R @ c
+
+    def _start(self, fr: FrameInput, state: str, reason: str = "") -> FrameResult:
+        R, t = self._predict() if state == "reinit" else (np.eye(3), np.zeros(3))
+        self._segment += 1
+        res = FrameResult(fr.id, state, R, t, keyframe=fr.id, segment=self._segment, reason=reason,
+                          n_matches=len(fr.features.keypoints))
+        self._kf = (fr, res)
+        self._kf_matches = 0
+        self._kf_depth = None
+        self._lost_run = 0
+        return res
+
+    def _lost(self, fr: FrameInput, reason: str, counts: bool = True, **kw) -> FrameResult:
+        if counts:
+            self._lost_run += 1
+        return FrameResult(fr.id, "lost", keyframe=self._kf[1].id if self._kf else "", segment=max(self._segment, 0),
+                           reason=reason, **kw)
+
+    # -- one frame
+    def step(self, fr: FrameInput) -> FrameResult:
+        """Process the next frame; returns (and records) its :class:`FrameResult`."""
+        res = self._step(fr)
+        self.results.append(res)
+        return res
+
+    def _step(self, fr: FrameInput) -> FrameResult:
+        cfg = self.cfg
+        if fr.features is None:
+            return self._lost(fr, fr.problem or "no features", counts=False)
+        nf = len(fr.features.keypoints)
+        if nf < cfg.min_matches:
+            return self._lost(fr, f"only {nf} features (< {cfg.min_matches})", counts=False)
+        if self._kf is None:
+            return self._start(fr, "init")
+        if self._lost_run >= cfg.reinit_after:
+            return self._start(fr, "reinit", f"re-initialised after {self._lost_run} lost frames")
+        kf_in, kf_res = self._kf
+        m = np.asarray(self.match(kf_in.features, fr.features), np.int64).reshape(-1, 2)
+        if len(m) < cfg.min_matches:
+            return self._lost(fr, f"{len(m)} matches to keyframe {kf_res.id} (< {cfg.min_matches})", n_matches=len(m))
+        kp_k = np.asarray(kf_in.features.keypoints, np.float64)[m[:, 0]]
+        kp_j = np.asarray(fr.features.keypoints, np.float64)[m[:, 1]]
+        rel = relative_motion(kp_k, kp_j, self.K, cfg)
+        if rel is None:
+            return self._lost(fr, f"no essential matrix to keyframe {kf_res.id}", n_matches=len(m))
+        R, t, inl = rel
+        n_in = int(inl.sum())
+        if n_in < cfg.min_inliers or n_in < cfg.min_inlier_ratio * len(m):
+            return self._lost(fr, f"{n_in} of {len(m)} matches are inliers to keyframe {kf_res.id}",
+                              n_matches=len(m), n_inliers=n_in)
+        # scale from the altimeter on the triangulated inliers
+        Pk = triangulate(R, t, self.K, kp_k[inl], kp_j[inl])
+        Pj = Pk @ R.T + t
+        ok = np.isfinite(Pk).all(axis=1) & (Pk[:, 2] > 0) & (Pj[:, 2] > 0)
+        # triangulation angle at each point: rays from both centres (0 and -R^T t in frame k)
+        ck = -R.T @ t
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a, b = Pk, Pk - ck
+            cosang = (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+        ok &= np.degrees(np.arccos(np.clip(cosang, -1, 1))) >= cfg.min_triangulation_deg
+        s_alt = []
+        if math.isfinite(fr.altimeter_m):
+            lam = boresight_depth(Pj[ok], kp_j[inl][ok], self.K, self.size, cfg)
+            if math.isfinite(lam) and lam > 0:
+                s_alt.append(fr.altimeter_m / lam)
+        if math.isfinite(kf_in.altimeter_m):
+            lam = boresight_depth(Pk[ok], kp_k[inl][ok], self.K, self.size, cfg)
+            if math.isfinite(lam) and lam > 0:
+                s_alt.append(kf_in.altimeter_m / lam)
+        # scale carried over from the keyframe's own metric depths of the same features
+        s_prop = math.nan
+        kf_depth = self._kf_depth
+        if kf_depth is not None:
+            fk = m[inl][ok, 0]
+            metric = kf_depth[fk]
+            use = np.isfinite(metric)
+            if use.sum() >= cfg.min_inliers:
+                s_prop = float(np.median(metric[use] / Pk[ok][use, 2]))
+        if not s_alt and not math.isfinite(s_prop):
+            return self._lost(fr, f"no altimeter scale (altimeter {fr.altimeter_m:.4g} m, {int(ok.sum())} "
+                                  f"triangulated inliers near the boresight)", n_matches=len(m), n_inliers=n_in)
+        log_alt = float(np.mean(np.log(s_alt))) if s_alt else math.nan
+        if math.isfinite(s_prop) and s_alt:
+            w = cfg.altimeter_weight
+            s = float(np.exp(w * log_alt + (1 - w) * math.log(s_prop)))
+        else:
+            s = float(np.exp(log_alt)) if s_alt else s_prop
+        depth_j = np.full(len(fr.features.keypoints), np.nan)
+        depth_j[m[inl][ok, 1]] = s * Pj[ok, 2]
+        Rj = R @ kf_res.R
+        tj = R @ kf_res.t + s * t
+        motion = float(np.median(np.linalg.norm(kp_j[inl] - kp_k[inl], axis=1)))
+        if self._kf_matches == 0:
+            self._kf_matches = n_in
+        new_kf = motion >= cfg.keyframe_motion * self.size[0] or n_in < cfg.keyframe_inlier_ratio * self._kf_matches
+        res = FrameResult(fr.id, "keyframe" if new_kf else "tracked", Rj, tj, keyframe=kf_res.id,
+                          segment=self._segment, n_matches=len(m), n_inliers=n_in, motion_px=motion, scale=s,
+                          inlier_matches=m[inl])
+        self._lost_run = 0
+        if new_kf:
+            self._kf = (fr, res)
+            self._kf_matches = 0
+            self._kf_depth = depth_j
+        return res
+
+    def run(self, frames, progress: Callable | None = None) -> list[FrameResult]:
+        """Process ``frames`` (an iterable of :class:`FrameInput`) in order."""
+        for fr in (progress(frames) if progress else frames):
+            self.step(fr)
+        return self.results
