@@ -21,7 +21,7 @@ app = typer.Typer(
 )
 
 # order = the data flow: sources, dataset, networks, learning, evaluation, deployment
-STAGES = ("world", "data", "models", "train", "tune", "eval", "deploy", "demo")
+STAGES = ("world", "data", "models", "train", "tune", "eval", "navigate", "deploy", "demo")
 
 
 def _register() -> None:
