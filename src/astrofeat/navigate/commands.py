@@ -11,7 +11,7 @@ def navigate_cmd(
     method: list[str] = typer.Option(..., "-m", "--method", help="method(s): rootsift, lafe, hafe-r2d2, disk-orig, "
                                      "xfeat, a checkpoint, an .onnx file, NAME+lightglue, or oracle (true projections)"),
     out: Path = typer.Option(..., "--out", "-o", help="output folder"),
-    max_features: int = typer.Option(0, help="keypoints per frame (0: the method's default)"),
+    max_features: int = typer.Option(1024, help="keypoints per frame (0: the protocol's 0.001 of the pixels)"),
     sfm: bool = typer.Option(True, help="also run structure from motion (pycolmap)"),
     loop_max_deg: float = typer.Option(15.0, help="SfM loop pairs: largest boresight angle, degrees"),
     ransac_px: float = typer.Option(1.0, help="essential-matrix RANSAC threshold, pixels"),

@@ -7,13 +7,16 @@ both in the body frame; then, over the registered frames:
 
 - ATE (absolute trajectory error): ``sqrt(mean |c R_a C_i + t_a - C*_i|^2) / mean |C*_i|`` in %;
   ``mean |C*_i|`` is the mean range to the body's centre.
-- rotation error: ``angle(R_i R_a^T, R*_i)`` in degrees (median and 85th percentile).
+- rotation error: ``angle(R_i A^T, R*_i)`` in degrees (median and 85th percentile), with the world's
+  rotation ``A`` fitted to the orientations themselves: the chordal mean ``A = proj_SO(3)(sum R*_i^T R_i)``
+  (SVD). Camera centres on a short arc pin ``R_a`` down only loosely, and its error would show as a
+  rotation error of every frame.
 - RPE (relative pose error) of frame j against the previous registered frame i: rotation
   ``angle(R_j R_i^T, R*_j R*_i^T)`` and translation ``|c R_a (C_j - C_i) - (C*_j - C*_i)| / mean range`` in %.
 
 When the centres lie (nearly) on a line the rotation about it is not determined by them; the
-alignment then also matches one point on each boresight at the mean range (``C + r b``, ``b`` the
-boresight in the world frame, scaled by the centres' spread ratio for the estimate).
+alignment then (and always for the SfM point cloud, :func:`align_poses`) also matches one point on each boresight at the mean range (``C + r b``, ``b`` the
+boresight in the world frame, scaled by the centres' own fit for the estimate).
 """
 from __future__ import annotations
 
@@ -30,14 +33,33 @@ def align_trajectory(C_est: np.ndarray, R_est: np.ndarray, C_true: np.ndarray, R
     try:
         return umeyama(C_est, C_true)
     except ValueError:
-        pass
+        return align_poses(C_est, R_est, C_true, R_true)
+
+
+def align_poses(C_est: np.ndarray, R_est: np.ndarray, C_true: np.ndarray, R_true: np.ndarray) -> Similarity:
+    """Sim(3) of the estimated poses onto the true ones: Umeyama on the centres ``(N, 3)`` and one point
+    on each boresight at the mean range (``C + r b``; the estimate's ``r`` divided by the scale of
+    the centres' own Umeyama fit, or of their spreads when collinear). Unlike the centres alone, this
+    pins the rotation down on a short arc, so it is the alignment used to put a point cloud into the body frame."""
     r = float(np.mean(np.linalg.norm(C_true, axis=1)))
-    spread = np.linalg.norm(C_true - C_true.mean(0), axis=1).mean() / max(
-        np.linalg.norm(C_est - C_est.mean(0), axis=1).mean(), 1e-300)
+    try:
+        spread = umeyama(C_est, C_true).scale
+    except ValueError:  # collinear centres: the scale from their spreads
+        spread = np.linalg.norm(C_true - C_true.mean(0), axis=1).mean() / max(
+            np.linalg.norm(C_est - C_est.mean(0), axis=1).mean(), 1e-300)
     b_est, b_true = R_est[:, 2, :], R_true[:, 2, :]  # boresight = third row of world -> camera
     x = np.concatenate([C_est, C_est + (r / max(spread, 1e-300)) * b_est])
     y = np.concatenate([C_true, C_true + r * b_true])
     return umeyama(x, y)
+
+
+def rotation_mean(Rs: np.ndarray) -> np.ndarray:
+    """Chordal L2 mean of rotations ``Rs (N, 3, 3)``: the rotation nearest ``sum_i R_i`` in the Frobenius
+    norm, ``U diag(1, 1, det(U V^T)) V^T`` from the SVD ``sum_i R_i = U S V^T``."""
+    U, _, Vt = np.linalg.svd(np.asarray(Rs).sum(axis=0))
+    W = np.eye(3)
+    W[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    return U @ W @ Vt
 
 
 def trajectory_errors(R_est: list, t_est: list, R_true: np.ndarray, C_true: np.ndarray) -> dict:
@@ -72,7 +94,8 @@ def trajectory_errors(R_est: list, t_est: list, R_true: np.ndarray, C_true: np.n
     out["aligned_centres"][idx] = Ca
     perr = np.linalg.norm(Ca - C_true[idx], axis=1)
     out["position_error_pct"][idx] = 100.0 * perr / mean_range
-    rerr = rotation_angle_deg(np.einsum("nij,kj->nik", Re, sim.R) @ np.transpose(R_true[idx], (0, 2, 1)))
+    A = rotation_mean(np.transpose(R_true[idx], (0, 2, 1)) @ Re)
+    rerr = rotation_angle_deg(np.einsum("nij,kj->nik", Re, A) @ np.transpose(R_true[idx], (0, 2, 1)))
     out["rotation_error_deg"][idx] = rerr
     for a, b in zip(idx, idx[1:]):
         dR_e = R_est[b] @ R_est[a].T

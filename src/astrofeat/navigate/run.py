@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from astrofeat.navigate.metrics import summarise_tracks, track_lengths, trajectory_errors
+from astrofeat.navigate.metrics import align_poses, summarise_tracks, track_lengths, trajectory_errors
 from astrofeat.navigate.sfm import SfMConfig, run_sfm, surface_distance, write_ply
 from astrofeat.navigate.vo import FrameInput, VOConfig, VisualOdometry
 
@@ -38,12 +38,12 @@ SUMMARY_COLUMNS = (
 
 @dataclass
 class NavigateConfig:
-    """Settings of a navigation run. max_features: keypoints per frame (None: the method's default,
-    0.001 of the pixels, sec. III-D). sfm: also run structure from motion. min_body_fraction: a frame
+    """Settings of a navigation run. max_features: keypoints per frame (None: the evaluation protocol's
+    0.001 of the pixels, sec. III-D, which is 262 at 512^2: too few to track, so 1024 by default). sfm: also run structure from motion. min_body_fraction: a frame
     whose pixels are brighter than ``body_threshold`` (of full scale) on less than this fraction is
     reported as "body out of view" and skipped."""
 
-    max_features: int | None = None
+    max_features: int | None = 1024
     sfm: bool = True
     min_body_fraction: float = 0.002
     body_threshold: float = 0.08
@@ -241,8 +241,11 @@ def navigate_method(seq: Sequence, spec, out: Path, cfg: NavigateConfig, log=pri
                         "sfm_reprojection_px": sfm.mean_reprojection_px, "sfm_points": int(len(sfm.points)),
                         "sfm_track_median": float(np.median(sfm.track_lengths)) if len(sfm.track_lengths) else math.nan})
         tracks["sfm"] = e2["aligned_centres"]
-        if e2["alignment"] is not None and len(sfm.points):
-            body_pts = e2["alignment"].apply(sfm.points)
+        reg = [k for k in range(n) if R_s[k] is not None]
+        if len(reg) >= 2 and len(sfm.points):
+            Rr = np.stack([R_s[k] for k in reg])
+            Cr = np.stack([-R_s[k].T @ t_s[k] for k in reg])
+            body_pts = align_poses(Cr, Rr, seq.C[reg], seq.R[reg]).apply(sfm.points)
             write_ply(mdir / "points.ply", body_pts)
             mesh, radius = _true_surface(seq)
             if mesh is not None:
