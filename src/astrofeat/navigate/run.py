@@ -128,7 +128,12 @@ def _resolve(spec, seq: Sequence, cfg: NavigateConfig):
 
         orc = OracleFeatures(seq.ds, seq.ids)
         return "oracle", (lambda k, img: orc.features(seq.rows[k].id)), _matcher(orc)
-    ex = resolve_method(spec, DetectConfig(max_features=cfg.max_features))
+    detect = DetectConfig()
+    if cfg.max_features:
+        # the protocol keeps N = density h w (sec. III-D); here N is the number asked for
+        rec = next(iter(seq.ds.images.values()))
+        detect = DetectConfig(density=cfg.max_features / float(rec.width * rec.height), max_features=cfg.max_features)
+    ex = resolve_method(spec, detect)
     name = getattr(ex, "name", str(spec))
     return name, (lambda k, img: ex.extract(img)), _matcher(ex)
 
