@@ -85,7 +85,11 @@ def run_sfm(work: str | Path, names: list[str], features: list[Features | None],
             cfg: SfMConfig | None = None, vo_cfg: VOConfig | None = None, progress: bool = False) -> SfMResult:
     """Reconstruct the frames ``names`` from their ``features`` (None = unusable) in the folder ``work``
     (``database.db`` and ``sparse/``, overwritten). See the module docstring."""
-    import pycolmap
+    try:
+        import pycolmap
+    except ImportError as e:
+        raise ValueError(f"structure from motion needs pycolmap (pip install 'pycolmap>=4.2.1'; make installs it), "
+                          f"or run navigate with --no-sfm: {e}") from None
 
     cfg = cfg or SfMConfig()
     vo_cfg = vo_cfg or VOConfig()
