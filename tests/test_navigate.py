@@ -137,7 +137,7 @@ def test_vo_and_sfm_on_true_projections_register_every_frame_exactly(sequence, t
     assert r["vo_ate_pct"] < 0.1 and r["vo_rot_median_deg"] < 0.1
     assert r["sfm_registered_pct"] == 100 and r["sfm_ate_pct"] < 0.1
     assert r["sfm_reprojection_px"] < 0.05 and r["sfm_surface_median_pct"] < 0.1
-    for f in ("summary.csv", "summary.md", "trajectory.png", "oracle/vo_frames.csv", "oracle/sfm_frames.csv",
+    for f in ("summary.csv", "summary.md", "trajectory.png", "report.html", "oracle/vo_frames.csv", "oracle/sfm_frames.csv",
               "oracle/points.ply"):
         assert (tmp_path / "nav" / f).is_file(), f
 
@@ -210,6 +210,16 @@ def test_navigate_cli_refuses_a_pair_dataset(tmp_path):
     (tmp_path / "ds").mkdir()
     r = CliRunner().invoke(app, ["navigate", str(tmp_path / "ds"), "-m", "oracle", "--out", str(tmp_path / "o")])
     assert r.exit_code != 0
+
+
+@pytest.mark.slow
+def test_evaluate_runs_unchanged_on_a_sequence(sequence, tmp_path):
+    from astrofeat.cli import app
+
+    r = CliRunner().invoke(app, ["evaluate", str(sequence), "-m", "rootsift", "--max-pairs", "3", "--no-progress",
+                                 "--out", str(tmp_path / "ev")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "ev" / "pairs.csv").read_text().count("\n") == 4  # header + 3 pairs
 
 
 @pytest.mark.slow

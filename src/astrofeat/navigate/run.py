@@ -6,6 +6,7 @@ their errors against the true poses (:mod:`astrofeat.navigate.metrics`). Outputs
 
     summary.csv, summary.md       one row per method (the Markdown table of docs/navigation.md)
     trajectory.png                truth and every method's aligned VO and SfM trajectories
+    report.html                   the table, the plot and the unusable frames in one page
     <method>/vo_frames.csv        per frame: state, keyframe, matches, inliers, scale, errors, timing
     <method>/sfm_frames.csv       per frame: registered, errors
     <method>/points.ply           the SfM point cloud in the body frame (after the Sim(3) alignment)
@@ -339,6 +340,34 @@ def plot_trajectories(path: Path, results: list[dict]) -> None:
     plt.close(fig)
 
 
+def write_report(path: Path, sequence: str, rows: list[dict], plot: Path, problems: dict[str, str]) -> None:
+    """A self-contained HTML page: the summary table, the trajectory plot (base64) and each method's
+    unusable frames (the navigation section beside ``astrofeat evaluate``'s report)."""
+    import base64
+    import html
+
+    from astrofeat.io import atomic_write_text
+
+    cols = list(SUMMARY_COLUMNS)
+
+    def cell(v):
+        return "–" if isinstance(v, float) and not math.isfinite(v) else (f"{v:.3g}" if isinstance(v, float) else str(v))
+
+    table = "<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cols) + "</tr>" + "".join(
+        "<tr>" + "".join(f"<td>{html.escape(cell(r.get(c, '')))}</td>" for c in cols) + "</tr>" for r in rows) + "</table>"
+    img = base64.b64encode(plot.read_bytes()).decode() if plot.is_file() else ""
+    probs = "".join(f"<h3>{html.escape(m)}</h3><pre>{html.escape(t) or 'none'}</pre>" for m, t in problems.items())
+    atomic_write_text(path, f"""<!doctype html><meta charset="utf-8"><title>navigation: {html.escape(sequence)}</title>
+<style>body{{font-family:sans-serif;margin:2em}} table{{border-collapse:collapse;font-size:12px}}
+td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}</style>
+<h1>Navigation along {html.escape(sequence)}</h1>
+<p>Visual odometry and structure from motion per method; definitions in docs/navigation.md.</p>
+<h2>Summary</h2>{table}
+<h2>Trajectories</h2><img style="max-width:100%" src="data:image/png;base64,{img}">
+<h2>Frames not used</h2>{probs}
+""")
+
+
 def navigate(sequence: str | Path, methods: list, out: str | Path, cfg: NavigateConfig | None = None,
              log=print) -> list[dict]:
     """Odometry and SfM along the sequence dataset ``sequence`` for every method; writes the files of
@@ -364,6 +393,10 @@ def navigate(sequence: str | Path, methods: list, out: str | Path, cfg: Navigate
     atomic_write_text(out / "summary.md", f"Sequence `{Path(sequence).name}`: {len(seq.rows)} frames.\n\n"
                       + markdown_table(rows))
     plot_trajectories(out / "trajectory.png", results)
+    from astrofeat.eval.methods import slug
+
+    write_report(out / "report.html", str(sequence), rows, out / "trajectory.png",
+                 {r["method"]: (out / slug(r["method"]) / "problems.txt").read_text() for r in results})
     for r in results:
         r.pop("_tracks", None)
     return rows
