@@ -13,6 +13,7 @@ def navigate_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="output folder"),
     max_features: int = typer.Option(1024, help="keypoints per frame (0: the protocol's 0.001 of the pixels)"),
     sfm: bool = typer.Option(True, help="also run structure from motion (pycolmap)"),
+    pyramid: bool = typer.Option(True, "--pyramid/--single-scale", help="multi-scale image pyramid for networks"),
     loop_max_deg: float = typer.Option(15.0, help="SfM loop pairs: largest boresight angle, degrees"),
     ransac_px: float = typer.Option(1.0, help="essential-matrix RANSAC threshold, pixels"),
     threads: int = typer.Option(0, help="CPU threads for the networks (0: all)"),
@@ -28,7 +29,7 @@ def navigate_cmd(
         import torch
 
         torch.set_num_threads(threads)
-    cfg = NavigateConfig(max_features=max_features or None, sfm=sfm, progress=progress, vo=VOConfig(ransac_px=ransac_px),
+    cfg = NavigateConfig(max_features=max_features or None, pyramid=pyramid, sfm=sfm, progress=progress, vo=VOConfig(ransac_px=ransac_px),
                          sfm_cfg=SfMConfig(loop_max_deg=loop_max_deg))
     with output_lock(out, "navigate"):
         rows = navigate(sequence, list(method), out, cfg, log=typer.echo)

@@ -40,11 +40,13 @@ SUMMARY_COLUMNS = (
 @dataclass
 class NavigateConfig:
     """Settings of a navigation run. max_features: keypoints per frame (None: the evaluation protocol's
-    0.001 of the pixels, sec. III-D, which is 262 at 512^2: too few to track, so 1024 by default). sfm: also run structure from motion. min_body_fraction: a frame
+    0.001 of the pixels, sec. III-D, which is 262 at 512^2: too few to track, so 1024 by default).
+    pyramid: multi-scale detection for the networks (the protocol's default; False: single scale). sfm: also run structure from motion. min_body_fraction: a frame
     whose pixels are brighter than ``body_threshold`` (of full scale) on less than this fraction is
     reported as "body out of view" and skipped."""
 
     max_features: int | None = 1024
+    pyramid: bool = True
     sfm: bool = True
     min_body_fraction: float = 0.002
     body_threshold: float = 0.08
@@ -129,11 +131,12 @@ def _resolve(spec, seq: Sequence, cfg: NavigateConfig):
 
         orc = OracleFeatures(seq.ds, seq.ids)
         return "oracle", (lambda k, img: orc.features(seq.rows[k].id)), _matcher(orc)
-    detect = DetectConfig()
+    detect = DetectConfig(pyramid=cfg.pyramid)
     if cfg.max_features:
         # the protocol keeps N = density h w (sec. III-D); here N is the number asked for
         rec = next(iter(seq.ds.images.values()))
-        detect = DetectConfig(density=cfg.max_features / float(rec.width * rec.height), max_features=cfg.max_features)
+        detect = DetectConfig(density=cfg.max_features / float(rec.width * rec.height), max_features=cfg.max_features,
+                              pyramid=cfg.pyramid)
     ex = resolve_method(spec, detect)
     name = getattr(ex, "name", str(spec))
     return name, (lambda k, img: ex.extract(img)), _matcher(ex)
