@@ -11,6 +11,7 @@ their errors against the true poses (:mod:`astrofeat.navigate.metrics`). Outputs
     <method>/sfm_frames.csv       per frame: registered, errors
     <method>/points.ply           the SfM point cloud in the body frame (after the Sim(3) alignment)
     <method>/problems.txt         every frame that could not be used, and why
+    <method>/features.npz         the method's features per frame (a re-run with the same method reuses them)
     config.json                   the full resolved configuration
 """
 from __future__ import annotations
@@ -110,6 +111,61 @@ def load_frame(seq: Sequence, k: int, cfg: NavigateConfig) -> tuple[np.ndarray |
     return img, None
 
 
+class FeatureCache:
+    """Features of one method per frame in ``<method>/features.npz``, so a re-run (other VO or SfM
+    settings) does not extract again. An entry is used only when the method settings (``key``) and the
+    frame's image (a SHA-256 of its pixels) are the same; otherwise it is recomputed."""
+
+    def __init__(self, path: Path, key: dict):
+        self.path = Path(path)
+        self.key = json.dumps(key, sort_keys=True, default=str)
+        self.entries: dict[str, dict] = {}
+        self.dirty = False
+        if self.path.is_file():
+            try:
+                with np.load(self.path, allow_pickle=False) as z:
+                    if str(z["key"]) == self.key:
+                        for name in z.files:
+                            if name.endswith("/keypoints"):
+                                fid = name[: -len("/keypoints")]
+                                self.entries[fid] = {f: z[f"{fid}/{f}"] for f in
+                                                     ("keypoints", "descriptors", "scores", "scales", "size", "digest", "time")}
+            except (OSError, ValueError, KeyError):
+                self.entries = {}  # unreadable cache: extract again
+
+    @staticmethod
+    def _digest(img: np.ndarray) -> str:
+        import hashlib
+
+        return hashlib.sha256(np.ascontiguousarray(img).tobytes()).hexdigest()
+
+    def get(self, fid: str, img: np.ndarray):
+        """``(Features, seconds it took)`` or None."""
+        from astrofeat.features import Features
+
+        e = self.entries.get(fid)
+        if e is None or str(e["digest"]) != self._digest(img):
+            return None
+        return Features(keypoints=e["keypoints"], scales=e["scales"], scores=e["scores"], descriptors=e["descriptors"],
+                        image_size=tuple(int(v) for v in e["size"])), float(e["time"])
+
+    def put(self, fid: str, img: np.ndarray, f, seconds: float) -> None:
+        self.entries[fid] = {"keypoints": np.asarray(f.keypoints, np.float32), "descriptors": np.asarray(f.descriptors),
+                             "scores": np.asarray(f.scores, np.float32), "scales": np.asarray(f.scales, np.float32),
+                             "size": np.asarray(f.image_size, np.int64), "digest": np.array(self._digest(img)),
+                             "time": np.array(seconds)}
+        self.dirty = True
+
+    def save(self) -> None:
+        if not self.dirty:
+            return
+        from astrofeat.io import atomic_save_npz
+
+        arrays = {f"{fid}/{k}": v for fid, e in self.entries.items() for k, v in e.items()}
+        atomic_save_npz(self.path, key=np.array(self.key), **arrays)
+        self.dirty = False
+
+
 def _matcher(extractor):
     import astrofeat
 
@@ -173,18 +229,28 @@ def navigate_method(seq: Sequence, spec, out: Path, cfg: NavigateConfig, log=pri
         from tqdm import tqdm
 
         rng = tqdm(rng, desc=f"navigate {name}: features", unit="frame", leave=False)
+    cache = FeatureCache(mdir / "features.npz", {"method": str(spec), "max_features": cfg.max_features,
+                                                  "pyramid": cfg.pyramid})
     for k in rng:
         img, problem = load_frame(seq, k, cfg)
         if problem is None:
-            t0 = time.perf_counter()
-            try:
-                feats[k] = features_of(k, img)
-            except (ValueError, RuntimeError) as e:
-                problem = f"frame {seq.rows[k].id}: feature extraction failed ({e})"
-            t_feat[k] = time.perf_counter() - t0
+            fid = seq.rows[k].id
+            hit = cache.get(fid, img)
+            if hit is not None:
+                feats[k], t_feat[k] = hit
+            else:
+                t0 = time.perf_counter()
+                try:
+                    feats[k] = features_of(k, img)
+                except (ValueError, RuntimeError) as e:
+                    problem = f"frame {fid}: feature extraction failed ({e})"
+                t_feat[k] = time.perf_counter() - t0
+                if feats[k] is not None and not feats[k].extra:  # (extra fields would not round-trip)
+                    cache.put(fid, img, feats[k], t_feat[k])
         if problem is not None:
             problems[k] = problem
             log(f"  {name}: {problem}; skipped")
+    cache.save()
     # visual odometry
     vo = VisualOdometry(camera.K, (camera.width, camera.height), match, cfg.vo)
     t_vo = np.full(n, np.nan)

@@ -52,7 +52,9 @@ class VOConfig:
     nearest the principal point in the altimeter plane fit. scale_radius: they must lie within this
     fraction of the image's smaller side of it. min_triangulation_deg: inliers seen under a smaller
     angle are too short-baseline for the scale. altimeter_weight: weight ``w`` of the altimeter in the
-    fused scale ``s = s_alt^w s_map^(1 - w)`` (module docstring).
+    fused scale ``s = s_alt^w s_map^(1 - w)`` (module docstring). pnp_px: reprojection threshold of the
+    PnP on the keyframe's map. min_parallax: without a map, a frame whose median motion to the
+    keyframe is under this fraction of the width waits (the essential matrix needs parallax).
     """
 
     ransac_px: float = 1.0
@@ -67,6 +69,8 @@ class VOConfig:
     scale_radius: float = 0.3
     min_triangulation_deg: float = 0.05
     altimeter_weight: float = 0.2
+    pnp_px: float = 2.0
+    min_parallax: float = 0.01
 
     def __post_init__(self) -> None:
         for name in ("ransac_px", "keyframe_motion", "scale_radius"):
@@ -344,14 +348,36 @@ class VisualOdometry:
             return self._lost(fr, f"{len(m)} matches to keyframe {kf_res.id} (< {cfg.min_matches})", n_matches=len(m))
         kp_k = np.asarray(kf_in.features.keypoints, np.float64)[m[:, 0]]
         kp_j = np.asarray(fr.features.keypoints, np.float64)[m[:, 1]]
-        rel = relative_motion(kp_k, kp_j, self.K, cfg)
-        if rel is None:
-            return self._lost(fr, f"no essential matrix to keyframe {kf_res.id}", n_matches=len(m))
-        R, t, inl = rel
+        motion_all = float(np.median(np.linalg.norm(kp_j - kp_k, axis=1)))
+        tracked = self._track_map(m, kp_k, kp_j)
+        if tracked is not None:  # PnP on the keyframe's map: metric, and sound at any parallax
+            R, t_metric, inl = tracked
+            t_norm = float(np.linalg.norm(t_metric))
+            t = t_metric / t_norm if t_norm > 0 else np.array([0.0, 0.0, 1.0])
+        else:
+            if motion_all < cfg.min_parallax * self.size[0]:
+                return self._lost(fr, f"{motion_all:.2g} px median motion to keyframe {kf_res.id}: too little "
+                                      f"parallax for the essential matrix", counts=False, n_matches=len(m))
+            rel = relative_motion(kp_k, kp_j, self.K, cfg)
+            if rel is None:
+                return self._lost(fr, f"no essential matrix to keyframe {kf_res.id}", n_matches=len(m))
+            R, t, inl = rel
+            t_norm = math.nan
         n_in = int(inl.sum())
         if n_in < cfg.min_inliers or n_in < cfg.min_inlier_ratio * len(m):
             return self._lost(fr, f"{n_in} of {len(m)} matches are inliers to keyframe {kf_res.id}",
                               n_matches=len(m), n_inliers=n_in)
+        motion = float(np.median(np.linalg.norm(kp_j[inl] - kp_k[inl], axis=1)))
+        if self._kf_matches == 0:
+            self._kf_matches = n_in
+        new_kf = motion >= cfg.keyframe_motion * self.size[0] or n_in < cfg.keyframe_inlier_ratio * self._kf_matches
+        if tracked is not None and not new_kf:
+            # a tracked frame: the map's metric pose as it is (its short baseline would make a poor altimeter fit)
+            res = FrameResult(fr.id, "tracked", R @ kf_res.R, R @ kf_res.t + t_metric, keyframe=kf_res.id,
+                              segment=self._segment, n_matches=len(m), n_inliers=n_in, motion_px=motion,
+                              scale=t_norm, inlier_matches=m[inl])
+            self._lost_run = 0
+            return res
         # scale from the altimeter on the triangulated inliers
         Pk = triangulate(R, t, self.K, kp_k[inl], kp_j[inl])
         Pj = Pk @ R.T + t
@@ -372,9 +398,9 @@ class VisualOdometry:
             if math.isfinite(lam) and lam > 0:
                 s_alt.append(kf_in.altimeter_m / lam)
         # scale carried over from the keyframe's own metric depths of the same features
-        s_prop = math.nan
+        s_prop = t_norm
         kf_depth = self._kf_depth
-        if kf_depth is not None:
+        if not math.isfinite(s_prop) and kf_depth is not None:
             fk = m[inl][ok, 0]
             metric = kf_depth[fk]
             use = np.isfinite(metric)
@@ -393,10 +419,6 @@ class VisualOdometry:
         depth_j[m[inl][ok, 1]] = s * Pj[ok, 2]
         Rj = R @ kf_res.R
         tj = R @ kf_res.t + s * t
-        motion = float(np.median(np.linalg.norm(kp_j[inl] - kp_k[inl], axis=1)))
-        if self._kf_matches == 0:
-            self._kf_matches = n_in
-        new_kf = motion >= cfg.keyframe_motion * self.size[0] or n_in < cfg.keyframe_inlier_ratio * self._kf_matches
         res = FrameResult(fr.id, "keyframe" if new_kf else "tracked", Rj, tj, keyframe=kf_res.id,
                           segment=self._segment, n_matches=len(m), n_inliers=n_in, motion_px=motion, scale=s,
                           inlier_matches=m[inl])
@@ -406,6 +428,38 @@ class VisualOdometry:
             self._kf_matches = 0
             self._kf_depth = depth_j
         return res
+
+    def _track_map(self, m: np.ndarray, kp_k: np.ndarray, kp_j: np.ndarray):
+        """PnP of the frame on the keyframe's metric map: the matched keyframe features with a depth are
+        back-projected, ``X = z K^-1 (u, v, 1)`` (keyframe camera frame), and RANSAC PnP + pose-only BA
+        (:func:`astrofeat.eval.pose.estimate_pose`, threshold ``pnp_px``) gives ``x_j = R x_k + t`` in
+        metres. The returned inliers ``(M,)`` are the PnP inliers plus the other matches consistent with
+        that motion (Sampson distance under ``ransac_px``, in front of both cameras), which are what a
+        new keyframe triangulates. None without a map or when PnP finds too few inliers."""
+        from astrofeat.eval.config import PoseConfig
+        from astrofeat.eval.pose import estimate_pose
+
+        cfg = self.cfg
+        if self._kf_depth is None:
+            return None
+        z = self._kf_depth[m[:, 0]]
+        has = np.flatnonzero(np.isfinite(z))
+        if len(has) < cfg.min_inliers:
+            return None
+        X = np.hstack([kp_k[has], np.ones((len(has), 1))]) @ np.linalg.inv(self.K).T * z[has, None]
+        est = estimate_pose(X, kp_j[has], self.K, PoseConfig(ransac_px=cfg.pnp_px, min_inliers=cfg.min_inliers))
+        if est is None or est.n_inliers < cfg.min_inliers or est.n_inliers < cfg.min_inlier_ratio * len(has):
+            return None
+        R, t = est.R, est.t
+        inl = np.zeros(len(m), bool)
+        inl[has[est.inliers]] = True
+        if np.linalg.norm(t) > 0:
+            th = t / np.linalg.norm(t)
+            P = triangulate(R, th, self.K, kp_k, kp_j)
+            epi = (sampson_px(_skew3(th) @ R, self.K, kp_k, kp_j) < cfg.ransac_px) & np.isfinite(P).all(axis=1) \
+                & (P[:, 2] > 0) & ((P @ R.T + th)[:, 2] > 0)
+            inl |= epi
+        return R, t, inl
 
     def run(self, frames, progress: Callable | None = None) -> list[FrameResult]:
         """Process ``frames`` (an iterable of :class:`FrameInput`) in order."""
