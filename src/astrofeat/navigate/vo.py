@@ -18,6 +18,14 @@ map). Poses are chained as world -> camera:
 
     R_j = R R_k,   t_j = R t_k + s t                 (world = the first keyframe's camera frame)
 
+Tracking between keyframes: once a keyframe has metric depths, each frame is located by RANSAC PnP
++ pose-only BA on the back-projected keyframe features, ``X = z K^-1 (u, v, 1)``
+(:func:`astrofeat.eval.pose.estimate_pose`), which is metric and sound at any parallax (the
+essential matrix degenerates as the baseline shrinks; at one or two pixels of motion it is noise).
+The essential matrix starts every map (after ``init``/``reinit``, waiting for ``min_parallax`` of
+motion) and stands in whenever PnP fails; a new keyframe triangulates its features with the PnP
+motion's direction and takes the fused scale ``s`` above with ``s_map = |t_PnP|``.
+
 Keyframes: a frame becomes the next keyframe when the median image motion of its inliers reaches
 ``keyframe_motion`` of the image width, or its inlier count drops under ``keyframe_inlier_ratio``
 of the keyframe's first match. States per frame: ``init`` (the first keyframe: the world origin),
