@@ -129,7 +129,7 @@ class FeatureCache:
                             if name.endswith("/keypoints"):
                                 fid = name[: -len("/keypoints")]
                                 self.entries[fid] = {f: z[f"{fid}/{f}"] for f in
-                                                     ("keypoints", "descriptors", "scores", "scales", "size", "digest", "time")}
+                                                     ("keypoints", "descriptors", "scores", "scales", "size", "digest", "time", "extra")}
             except (OSError, ValueError, KeyError):
                 self.entries = {}  # unreadable cache: extract again
 
@@ -147,10 +147,14 @@ class FeatureCache:
         if e is None or str(e["digest"]) != self._digest(img):
             return None
         return Features(keypoints=e["keypoints"], scales=e["scales"], scores=e["scores"], descriptors=e["descriptors"],
-                        image_size=tuple(int(v) for v in e["size"])), float(e["time"])
+                        image_size=tuple(int(v) for v in e["size"]), extra=json.loads(str(e["extra"]))), float(e["time"])
 
     def put(self, fid: str, img: np.ndarray, f, seconds: float) -> None:
-        self.entries[fid] = {"keypoints": np.asarray(f.keypoints, np.float32), "descriptors": np.asarray(f.descriptors),
+        try:  # Features.extra holds small settings (pyramid levels, descriptor metric)
+            extra = json.dumps(f.extra)
+        except TypeError:
+            return  # not JSON: do not cache this method's features
+        self.entries[fid] = {"extra": np.array(extra), "keypoints": np.asarray(f.keypoints, np.float32), "descriptors": np.asarray(f.descriptors),
                              "scores": np.asarray(f.scores, np.float32), "scales": np.asarray(f.scales, np.float32),
                              "size": np.asarray(f.image_size, np.int64), "digest": np.array(self._digest(img)),
                              "time": np.array(seconds)}
@@ -245,7 +249,7 @@ def navigate_method(seq: Sequence, spec, out: Path, cfg: NavigateConfig, log=pri
                 except (ValueError, RuntimeError) as e:
                     problem = f"frame {fid}: feature extraction failed ({e})"
                 t_feat[k] = time.perf_counter() - t0
-                if feats[k] is not None and not feats[k].extra:  # (extra fields would not round-trip)
+                if feats[k] is not None:
                     cache.put(fid, img, feats[k], t_feat[k])
         if problem is not None:
             problems[k] = problem

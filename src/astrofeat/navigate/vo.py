@@ -23,8 +23,11 @@ Tracking between keyframes: once a keyframe has metric depths, each frame is loc
 (:func:`astrofeat.eval.pose.estimate_pose`), which is metric and sound at any parallax (the
 essential matrix degenerates as the baseline shrinks; at one or two pixels of motion it is noise).
 The essential matrix starts every map (after ``init``/``reinit``, waiting for ``min_parallax`` of
-motion) and stands in whenever PnP fails; a new keyframe triangulates its features with the PnP
-motion's direction and takes the fused scale ``s`` above with ``s_map = |t_PnP|``.
+motion), stands in whenever PnP fails, and gives every new keyframe its pose: a chain of
+essential matrices over keyframe baselines keeps its errors independent, where PnP on the map would
+carry a distortion of the first structure into every later keyframe (measured on a 60-frame orbit
+with RootSIFT: ATE 4.7 % with PnP keyframes, 1.9 % with E keyframes; E for every frame: 1.5 %
+but only 77 % of the frames registered, the rest waiting for parallax).
 
 Keyframes: a frame becomes the next keyframe when the median image motion of its inliers reaches
 ``keyframe_motion`` of the image width, or its inlier count drops under ``keyframe_inlier_ratio``
@@ -61,7 +64,8 @@ class VOConfig:
     fraction of the image's smaller side of it. min_triangulation_deg: inliers seen under a smaller
     angle are too short-baseline for the scale. altimeter_weight: weight ``w`` of the altimeter in the
     fused scale ``s = s_alt^w s_map^(1 - w)`` (module docstring). pnp_px: reprojection threshold of the
-    PnP on the keyframe's map. min_parallax: without a map, a frame whose median motion to the
+    PnP on the keyframe's map. map_tracking: False = every frame from the essential matrix (the ablation).
+    min_parallax: without a map, a frame whose median motion to the
     keyframe is under this fraction of the width waits (the essential matrix needs parallax).
     """
 
@@ -78,6 +82,7 @@ class VOConfig:
     min_triangulation_deg: float = 0.05
     altimeter_weight: float = 0.2
     pnp_px: float = 2.0
+    map_tracking: bool = True
     min_parallax: float = 0.01
 
     def __post_init__(self) -> None:
@@ -379,6 +384,14 @@ class VisualOdometry:
         if self._kf_matches == 0:
             self._kf_matches = n_in
         new_kf = motion >= cfg.keyframe_motion * self.size[0] or n_in < cfg.keyframe_inlier_ratio * self._kf_matches
+        if tracked is not None and new_kf:
+            # a keyframe is the end of a long baseline: its relative pose from the essential matrix, as in the
+            # keyframe chain without a map (the map's PnP would carry any distortion of the first
+            # structure into every later keyframe; errors of successive essential matrices stay independent)
+            rel = relative_motion(kp_k, kp_j, self.K, cfg)
+            if rel is not None and rel[2].sum() >= max(cfg.min_inliers, cfg.min_inlier_ratio * len(m)):
+                R, t, inl = rel
+                n_in, t_norm = int(inl.sum()), math.nan
         if tracked is not None and not new_kf:
             # a tracked frame: the map's metric pose as it is (its short baseline would make a poor altimeter fit)
             res = FrameResult(fr.id, "tracked", R @ kf_res.R, R @ kf_res.t + t_metric, keyframe=kf_res.id,
@@ -448,7 +461,7 @@ class VisualOdometry:
         from astrofeat.eval.pose import estimate_pose
 
         cfg = self.cfg
-        if self._kf_depth is None:
+        if self._kf_depth is None or not cfg.map_tracking:
             return None
         z = self._kf_depth[m[:, 0]]
         has = np.flatnonzero(np.isfinite(z))
