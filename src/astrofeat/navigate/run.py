@@ -461,8 +461,8 @@ def navigate(sequence: str | Path, methods: list, out: str | Path, cfg: Navigate
     for spec in methods:
         log(f"navigate {sequence}: {spec}")
         results.append(navigate_method(seq, spec, out, cfg, log))
-    rows = [{k: r.get(k, math.nan) for k in SUMMARY_COLUMNS} for r in results]
-    _write_csv(out / "summary.csv", rows)
+        rows = [{k: r.get(k, math.nan) for k in SUMMARY_COLUMNS} for r in results]
+        _write_csv(out / "summary.csv", rows)  # after every method: a long run keeps what it finished
     atomic_write_text(out / "summary.md", f"Sequence `{Path(sequence).name}`: {len(seq.rows)} frames.\n\n"
                       + markdown_table(rows))
     plot_trajectories(out / "trajectory.png", results)
