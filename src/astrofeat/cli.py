@@ -21,7 +21,7 @@ app = typer.Typer(
 )
 
 # order = the data flow: sources, dataset, networks, learning, evaluation, deployment
-STAGES = ("world", "data", "models", "train", "tune", "eval", "deploy", "demo")
+STAGES = ("world", "data", "models", "train", "tune", "eval", "navigate", "deploy", "demo")
 
 
 def _register() -> None:
@@ -48,3 +48,7 @@ def main() -> None:
             sys.stderr.flush()
             os._exit(2)
         sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()
