@@ -507,3 +507,37 @@ def test_extract_detection_options() -> None:
         detect_config(overrides=["bogus=1"])
     with pytest.raises(ValueError, match="--top-k"):
         detect_config(top_k=0)
+
+
+@pytest.mark.parametrize("threshold, folded", [(20.0, True), (10.0, False)])
+def test_softplus_rewrite_drops_torchs_guard_only_where_it_changes_nothing(tmp_path: Path, threshold: float,
+                                                                        folded: bool) -> None:
+    """torch exports softplus(x) as Where(x > 20, x, Softplus(x)); after the rewrite the guard is gone
+    (the chain is x there in float32) and the graph gives the same values; a lower threshold stays."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    from astrofeat.deploy.export import rewrite_softplus
+
+    nodes = [helper.make_node("Softplus", ["x"], ["sp"]),
+             helper.make_node("Greater", ["x", "t"], ["big"]),
+             helper.make_node("Where", ["big", "x", "sp"], ["y"]),
+             helper.make_node("Neg", ["y"], ["z"])]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [None]),
+                               helper.make_tensor_value_info("z", TensorProto.FLOAT, [None])],
+                              [helper.make_tensor("t", TensorProto.FLOAT, [], [threshold])])
+    path = tmp_path / "g.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+    x = np.concatenate([np.linspace(-100, 100, 20001), [16.5, 17.0, 17.5, 20.0, 20.5, np.inf, -np.inf]]
+                       ).astype(np.float32)
+    want = np.where(x > threshold, x, np.logaddexp(0, x.astype(np.float64))).astype(np.float32)
+    assert rewrite_softplus(path) == 1
+    model = onnx.load(str(path))
+    ops = [n.op_type for n in model.graph.node]
+    assert "Softplus" not in ops and (("Where" in ops) != folded) and (("Greater" in ops) != folded)
+    assert [i.name for i in model.graph.initializer if i.name == "t"] == ([] if folded else ["t"])
+    y, z = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"x": x})
+    np.testing.assert_allclose(y, want, rtol=1e-6, atol=1e-7)  # float32: 1 + e^-x rounds to 1
+    np.testing.assert_array_equal(z, -y)
+    assert np.array_equal(y[x > 17], x[x > 17])  # exactly x where the guard was

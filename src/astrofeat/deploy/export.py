@@ -68,7 +68,11 @@ def rewrite_softplus(path: str | Path) -> int:
 
     The same function (eq. 1's softplus, overflow-safe; equal to float32 rounding), but ONNX Runtime's
     Softplus kernel is scalar code: on a 512^2 detection map it took ~9 % of LAFE's forward, the
-    vectorised Abs/Exp/Log/Relu chain ~1 %. Rewritten in place; returns the number of nodes replaced.
+    vectorised Abs/Exp/Log/Relu chain ~1 %. torch's ``softplus(x)`` exports as ``Where(x > 20, x,
+    Softplus(x))``; that guard is dropped (:func:`_drop_softplus_guards`): for x > 17 the chain is x
+    exactly in float32 (1 + e^-x rounds to 1), so the guard costs two passes over the map (~3 % of
+    LAFE's forward at 512^2) and changes nothing. Rewritten in place; returns the number of Softplus
+    nodes replaced.
     """
     import onnx
     from onnx import TensorProto, helper
@@ -95,12 +99,54 @@ def rewrite_softplus(path: str | Path) -> int:
                   helper.make_node("Add", [f"{p}_relu", f"{p}_log"], [y], name=f"{p}_sum")]
         count += 1
     del graph.node[:]
-    graph.node.extend(nodes)
+    graph.node.extend(_drop_softplus_guards(graph, nodes))
     onnx.checker.check_model(proto)
     tmp = path.with_name(f".{path.name}.tmp")
     onnx.save(proto, str(tmp))
     tmp.replace(path)
     return count
+
+
+def _drop_softplus_guards(graph, nodes: list) -> list:
+    """``nodes`` without ``Where(Greater(x, t), x, s)`` where ``s`` is a rewritten softplus of ``x`` and
+    the constant ``t >= 17`` (the chain equals x there); the Where's readers read ``s``, a graph output
+    named by the Where keeps its name (the chain's last node is renamed to it)."""
+    from onnx import numpy_helper
+
+    inits = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    producer = {o: n for n in nodes for o in n.output}
+    outputs = {o.name for o in graph.output}
+    rename, drop, guards = {}, set(), set()
+    for n in nodes:
+        if n.op_type != "Where" or len(n.input) != 3:
+            continue
+        cond, x, s = n.input
+        g, chain = producer.get(cond), producer.get(s)
+        t = inits.get(g.input[1]) if g is not None and g.op_type == "Greater" and len(g.input) == 2 else None
+        if t is None or t.size != 1 or float(t) < 17.0 or g.input[0] != x or chain is None \
+                or not chain.name.startswith(REWRITE_PREFIX) or chain.op_type != "Add" \
+                or producer[chain.input[0]].input[0] != x:
+            continue
+        readers = [m for m in nodes if cond in m.input and m is not n]
+        drop.add(id(n))
+        if not readers:
+            drop.add(id(g))
+            guards.add(g.input[1])
+        if n.output[0] in outputs:
+            chain.output[0] = n.output[0]
+            rename[s] = n.output[0]
+        else:
+            rename[n.output[0]] = s
+    kept = [n for n in nodes if id(n) not in drop]
+    for n in kept:
+        for i, name in enumerate(n.input):
+            if name in rename:
+                n.input[i] = rename[name]
+    read = {i for n in kept for i in n.input}
+    orphans = [i for i in graph.initializer if i.name not in read and i.name in guards]
+    for i in orphans:  # the guards' thresholds (ONNX Runtime warns about unused initialisers)
+        graph.initializer.remove(i)
+    return kept
 
 
 def load_network(spec, random_init: bool = False):

@@ -120,42 +120,57 @@ def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, bor
     if det.ndim != 2 or qlt.shape != det.shape:
         raise ValueError(f"nms_candidates: det and qlt must be (H, W) of one size, got {det.shape}, {qlt.shape}")
     h, w = det.shape
+    b = min(max(border, 0), h, w)
+    if h <= 2 * b or w <= 2 * b:
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
+    # candidates lie in [b, h - b) x [b, w - b); whether one is a maximum and whether a neighbour is a tied
+    # maximum before it reads det up to 3 pixels further out, so with b >= 3 the filters run on that
+    # region only (offset o; its outermost rows and columns come out wrong and are never read)
+    o = b - 3 if b >= 3 else 0
+    region = det[o:h - o, o:w - o]
+    hr, wr = region.shape
     # OpenCV's 3x3 box filter and maximum, borders replicated (scipy's mode="nearest"), in float64: the box
     # filter sums before it divides, so a saturated flat region (det = 1) stays exactly flat. Ties of the
     # smoothed map (a single-pixel peak smooths into a 3x3 plateau) go to the larger raw detection (the
     # 1e-7 det term)
-    smooth = cv2.boxFilter(det, cv2.CV_64F, (3, 3), borderType=cv2.BORDER_REPLICATE)  # sums in float64
-    np.add(smooth, det * np.float32(1e-7), out=smooth)
+    smooth = cv2.boxFilter(region, cv2.CV_64F, (3, 3), borderType=cv2.BORDER_REPLICATE)  # sums in float64
+    np.add(smooth, region * np.float32(1e-7), out=smooth)
     peaks = cv2.compare(smooth, cv2.dilate(smooth, _KERNEL3, borderType=cv2.BORDER_REPLICATE), cv2.CMP_EQ)
-    b = min(max(border, 0), h, w)
-    inner = peaks[b:h - b, b:w - b]
-    found = cv2.findNonZero(inner) if inner.size else None  # x, y in raster order
+    found = cv2.findNonZero(peaks[b - o:h - b - o, b - o:w - b - o])  # x, y in raster order
     if found is None:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
     found = found.reshape(-1, 2).astype(np.int64)
     xs, ys = found[:, 0] + b, found[:, 1] + b
-    # the rest is per candidate (a few thousand of 512^2 pixels): a plateau of tied maxima (a saturated
-    # map would make every pixel a maximum) keeps only the maxima without a tied maximum before them in
-    # raster order (left, upper left, above, upper right); the raw threshold; the score
-    flat = ys * w + xs
-    sm = smooth.ravel()
-    pk = peaks.ravel()
-    own = sm[flat]
-    keep = det.ravel()[flat] >= threshold
-    for dy, dx in ((-1, -1), (-1, 0), (-1, 1), (0, -1)):
-        ok = (ys + dy >= 0) & (xs + dx >= 0) & (xs + dx < w)
-        q = np.where(ok, flat + dy * w + dx, 0)
-        keep &= ~(ok & (pk[q] != 0) & (sm[q] == own))
-    xs, ys, flat = xs[keep], ys[keep], flat[keep]
-    scores = det.ravel()[flat] * qlt.ravel()[flat]
+    # the rest is per candidate (a few thousand of 512^2 pixels): the raw threshold, the score, and the
+    # plateau rule (a saturated map would make every pixel a maximum): of tied maxima keep only those
+    # without a tied maximum before them in raster order (left, upper left, above, upper right)
+    keep = det[ys, xs] >= threshold
+    xs, ys = xs[keep], ys[keep]
+    scores = det[ys, xs] * qlt[ys, xs]
+    local = (ys - o) * wr + (xs - o)  # index into the region's maps
+    sm, pk = smooth.ravel(), peaks.ravel()
+
+    def untied(idx: np.ndarray) -> np.ndarray:
+        x, y, at = xs[idx], ys[idx], local[idx]
+        own, free = sm[at], np.ones(len(idx), bool)
+        for dy, dx in ((-1, -1), (-1, 0), (-1, 1), (0, -1)):
+            ok = (y + dy >= 0) & (x + dx >= 0) & (x + dx < w)
+            q = np.where(ok, at + dy * wr + dx, 0)
+            free &= ~(ok & (pk[q] != 0) & (sm[q] == own))
+        return idx[free]
+
+    every = np.arange(len(scores))
     if max_candidates is not None and 0 < max_candidates < len(scores):
-        # only candidates scoring at least the max_candidates-th best can be in the top; ties at that
-        # score stay in raster order, so the stable sort of those gives the full sort's first entries
+        # only candidates scoring at least the max_candidates-th best can be in the top (ties at that score
+        # stay in raster order, so the stable sort of those gives the full sort's first entries); the
+        # plateau rule runs on those alone unless it leaves fewer than max_candidates
         kth = np.partition(scores, len(scores) - max_candidates)[len(scores) - max_candidates]
-        top = np.flatnonzero(scores >= kth)
-        order = top[np.argsort(-scores[top], kind="stable")][:max_candidates]
+        top = untied(np.flatnonzero(scores >= kth))
+        if len(top) < max_candidates:
+            top = untied(every)
     else:
-        order = np.argsort(-scores, kind="stable")[:max_candidates]
+        top = untied(every)
+    order = top[np.argsort(-scores[top], kind="stable")][:max_candidates]
     return np.stack([xs[order], ys[order]], axis=1), scores[order].astype(np.float32)
 
 

@@ -168,8 +168,8 @@ class OnnxExtractor(DenseExtractor):
 
     def describe(self, feat: np.ndarray, xy: np.ndarray) -> np.ndarray:
         """Descriptors ``(n, D)`` at level pixels ``xy (n, 2)`` from the head input ``feat (C, h, w)``: the
-        head on the cells bilinear sampling reads, blended as :func:`sample_descriptors` blends the dense map."""
-        from astrofeat.extract.detect import interpolate_corners
+        head on the cells bilinear sampling reads, blended as :func:`sample_descriptors` blends the dense map
+        (in float32)."""
         from astrofeat.extract.onnx_head import head_cells
 
         c, hs, ws = feat.shape
@@ -181,7 +181,13 @@ class OnnxExtractor(DenseExtractor):
         desc = self.cell_session.run(None, {"feat_cells": rows, "taps": taps})[0]  # (K, D)
         self.cell_run_seconds[0] += time.perf_counter() - t
         self.cell_run_seconds[1] += time.process_time() - c0
-        return interpolate_corners(*(desc[i] for i in corners), fu, fv)
+        # the bilinear blend of the four corners and the L2 normalisation in float32: the cell graph's
+        # descriptors already differ from the dense map's by float32 rounding, so float64 buys nothing here
+        fu, fv = fu.astype(np.float32), fv.astype(np.float32)
+        weights = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])[:, :, None]  # (4, n, 1)
+        out = (desc[corners] * weights).sum(axis=0)  # (n, D)
+        norm = np.sqrt(np.einsum("nd,nd->n", out, out))[:, None]
+        return out / np.maximum(norm, np.float32(1e-12))
 
     def extract(self, image: np.ndarray) -> Features:
         """As :meth:`DenseExtractor.extract`; with :attr:`head`, the descriptor head runs only where needed."""
