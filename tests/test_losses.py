@@ -590,3 +590,36 @@ def test_infonce_descriptor_term_prefers_the_own_teacher_descriptor():
                 dict(descriptor_cells="some")):
         with pytest.raises(ValueError, match="loss.config"):
             DistillLossConfig(**bad)
+
+
+@pytest.mark.parametrize("options", [dict(), dict(descriptor_sampling="bilinear", descriptor_cells="held",
+                                                  descriptor_loss="infonce", temperature=0.1)])
+def test_cell_targets_of_a_teacher_give_the_loss_of_its_maps(options):
+    """A teacher bank stores teacher_cell_targets(); the loss from them equals the loss from the maps
+    (values and gradients), also when stored at reduced precision and read back."""
+    from astrofeat.losses import DistillLossConfig
+    from astrofeat.losses.distill import teacher_cell_targets
+
+    teacher = _teacher(2, 16, 32, 40, 51)
+    teacher["det"] = (teacher["det"] > 0.7).float() * 0.9  # some cells hold a keypoint, some do not
+    cfg = DistillLossConfig(detection_target="cell", descriptor_target="peak", **options)
+    loss = DistillLoss(cfg)
+    g = torch.Generator().manual_seed(5)
+    des = F.normalize(torch.randn(2, 16, 4, 5, generator=g), dim=1).requires_grad_()
+    det = torch.rand(2, 1, 32, 40, generator=g).requires_grad_()
+    full, terms_full = loss(dict(des=des, det=det), teacher)
+    ga = torch.autograd.grad(full, (des, det))
+    targets = teacher_cell_targets(teacher, 8)
+    assert targets["cell_max"].shape == (2, 1, 4, 5) and targets["cell_des"].shape == (2, 16, 4, 5)
+    cells, terms_cells = loss(dict(des=des, det=det), targets)
+    gb = torch.autograd.grad(cells, (des, det))
+    assert terms_cells == pytest.approx(terms_full, rel=1e-6, abs=1e-7)
+    for a, b in zip(ga, gb):
+        torch.testing.assert_close(a, b)
+    stored = dict(cell_max=targets["cell_max"], cell_index=targets["cell_index"].to(torch.uint8),
+                  cell_des=targets["cell_des"].half())
+    assert loss(dict(des=des, det=det), stored)[1]["total"] == pytest.approx(terms_full["total"], rel=2e-3)
+    with pytest.raises(ValueError, match="do not fit"):
+        loss(dict(des=des[:, :, :3], det=det[:, :, :24]), targets)
+    with pytest.raises(ValueError, match="serve only"):
+        DistillLoss(DistillLossConfig())(dict(des=des, det=det), targets)

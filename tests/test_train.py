@@ -417,3 +417,84 @@ def test_init_starts_from_a_checkpoint(tiny, tmp_path):
     save_checkpoint(wide, tmp_path / "wide")
     with pytest.raises(ValueError, match="does not fit model.config"):
         Trainer(config(tiny, "hafe-r2d2", "r2d2", narrow=True, **{"train.init": tmp_path / "wide"}), tmp_path / "r3")
+
+
+# ------------------------------------------------------------------ teacher bank
+
+CELL_LOSS = {"loss.config.detection_target": "cell", "loss.config.descriptor_target": "peak",
+             "loss.config.descriptor_sampling": "bilinear", "loss.config.descriptor_cells": "held",
+             "loss.config.descriptor_loss": "infonce",
+             "data.augment.student_gain": 1.3, "data.augment.student_noise": 0.01}
+
+
+def test_teacher_bank_holds_the_teachers_targets_resumes_and_trains(tiny, teacher, tmp_path):
+    """The bank stores, for the first N samples of the training stream, the crop the trainer would draw
+    and the teacher's cell targets on it; a stopped build resumes; a run trains from it without calling
+    the teacher; a bank of another teacher or crop is refused, naming bank.json."""
+    from astrofeat.data.torch_datasets import SingleImageSet
+    from astrofeat.losses.distill import teacher_cell_targets
+    from astrofeat.models.registry import load
+    from astrofeat.train.teacher_bank import TeacherBankSet, build_bank
+
+    cfg = config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS)
+    full = tmp_path / "bank"
+    assert build_bank(cfg, full, 5, batch=2, progress=False)["done"] == 5
+    before = {k: np.load(full / f"{k}.npy").copy() for k in ("image", "cell_max", "cell_index", "cell_des")}
+    doc = json.loads((full / "bank.json").read_text())
+    (full / "bank.json").write_text(json.dumps({**doc, "done": 2}))  # as if stopped after 2 entries
+    with pytest.raises(ValueError, match="2 of 5 entries"):
+        TeacherBankSet(full, cfg.data.augment)
+    for k in before:
+        a = np.load(full / f"{k}.npy", mmap_mode="r+")
+        a[2:] = 0
+        a.flush()
+    assert build_bank(cfg, full, 5, batch=2, progress=False)["done"] == 5  # resumes at entry 2
+    for k, a in before.items():
+        np.testing.assert_array_equal(np.load(full / f"{k}.npy"), a)
+    with pytest.raises(ValueError, match="other settings"):
+        build_bank(cfg, full, 4, progress=False)
+    data = SingleImageSet([str(tiny)], "train", cfg.data.augment, cfg.data.crop, cfg.train.seed, train=True)
+    net = load(teacher).eval()
+    banked = TeacherBankSet(full, cfg.data.augment, cfg.train.seed)
+    for n in range(5):
+        x = data[n]["teacher"][None]
+        with torch.no_grad():
+            want = teacher_cell_targets(net(x), 8)
+        k = n  # entry n of the bank is sample n of the stream
+        np.testing.assert_allclose(banked.arrays["image"][k, 0], x[0, 0].numpy(), atol=1e-3)
+        np.testing.assert_array_equal(banked.arrays["cell_index"][k], want["cell_index"][0].numpy())
+        np.testing.assert_allclose(banked.arrays["cell_max"][k], want["cell_max"][0].numpy(), rtol=1e-6)
+        np.testing.assert_allclose(banked.arrays["cell_des"][k], want["cell_des"][0].numpy(), atol=1e-3)
+    item = banked[7]
+    assert item["student"].shape == item["teacher"].shape == (1, 64, 64)
+    assert item["cell_des"].shape == (128, 8, 8) and item["cell_index"].dtype == torch.int64
+    again = next(m for m in range(5, 10) if banked._stream(m) == banked._stream(1))  # same entry, next pass
+    assert torch.equal(banked[1]["teacher"], banked[again]["teacher"])
+    assert not torch.equal(banked[1]["student"], banked[again]["student"])  # new photometry each pass
+
+    run_cfg = config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS,
+                     **{"distill.bank": str(full), "train.val_every": 100})
+    trainer = Trainer(run_cfg, tmp_path / "run")
+    calls, validating = [], []
+    trainer.teacher.register_forward_hook(lambda *a: calls.append(bool(validating)))
+    validate = trainer.validate
+
+    def counted_validate():
+        validating.append(1)
+        try:
+            return validate()
+        finally:
+            validating.clear()
+
+    trainer.validate = counted_validate
+    trainer.fit()
+    assert trainer.step == 4 and all(calls)  # the teacher ran for validation only, never in a step
+    log = (tmp_path / "run" / "train.csv").read_text().splitlines()
+    assert len(log) == 5 and all(math.isfinite(float(r.split(",")[1])) for r in log[1:])
+
+    other = config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS,
+                   **{"distill.bank": str(full), "data.crop": 56})
+    with pytest.raises(ValueError, match="bank.json.*data.crop"):
+        Trainer(other, tmp_path / "run2")
+    with pytest.raises(ValueError, match="cell targets"):
+        build_bank(config(tiny, "lafe", "distill", steps=4, teacher=teacher), tmp_path / "bad", 2, progress=False)

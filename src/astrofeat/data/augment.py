@@ -373,10 +373,16 @@ class SingleImageAugmenter:
         off = (int(rng.integers(0, size[0] - c + 1)), int(rng.integers(0, size[1] - c + 1)))  # step 3
         flip = bool(cfg.flip and rng.random() < 0.5)                          # step 4
         teacher = _photometric(resize_crop(warped, size, off, c, flip), rng, cfg.noise, cfg.gain)  # 5, 6
-        student = _photometric(teacher.copy(), rng, 0.0, cfg.student_gain)
-        if cfg.student_noise > 0:
-            student = np.clip(student + rng.normal(0.0, cfg.student_noise, student.shape).astype(np.float32), 0, 1)
-        return AugmentedSingle(teacher, student.astype(np.float32))
+        return AugmentedSingle(teacher, student_view(teacher, rng, cfg))
+
+
+def student_view(teacher: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
+    """The student's copy of a teacher crop: its own gain (``student_gain``) and Gaussian noise
+    (``student_noise``), clipped to [0, 1]; float32 of the crop's shape."""
+    student = _photometric(np.array(teacher, np.float32), rng, 0.0, cfg.student_gain)
+    if cfg.student_noise > 0:
+        student = np.clip(student + rng.normal(0.0, cfg.student_noise, student.shape).astype(np.float32), 0, 1)
+    return student.astype(np.float32)
 
 
 def validation_single(image: np.ndarray, cfg: AugmentConfig, crop: int) -> np.ndarray:

@@ -59,6 +59,7 @@ from torch import Tensor, nn
 
 from astrofeat.losses.common import loss_dtype, unpack_output
 
+CELL_TARGET_KEYS = ("cell_max", "cell_index", "cell_des")  # teacher_cell_targets(): a teacher bank's entries
 DETECTION_THRESHOLD = 0.5  # a teacher cell "holds a keypoint" where its maximum passes extraction's threshold
 
 
@@ -205,54 +206,21 @@ class DistillLoss(nn.Module):
 
         Args:
             student: ``des (B, D, H/s, W/s)`` unit descriptors, ``det (B, 1, H, W)`` in [0, 1].
-            teacher: ``des (B, D, H, W)``, ``det`` and ``qlt (B, 1, H, W)`` in [0, 1].
+            teacher: ``des (B, D, H, W)``, ``det`` and ``qlt (B, 1, H, W)`` in [0, 1]; or, for the cell
+                detection target with the peak descriptor target, the teacher's
+                :func:`teacher_cell_targets` (``cell_max``, ``cell_index``, ``cell_des``: a teacher bank).
             step: training step; eq. 13 has no schedule, it is accepted for the trainer's common call.
 
         Terms: ``total``, ``descriptor`` (mean squared L2 distance per cell, in [0, 4]),
         ``detection`` (mean BCE per pixel), ``w1``, ``w2``.
         """
         des_s, det_s = unpack_output(student, "student", ("des", "det"))
-        des_t, det_t, qlt_t = unpack_output(teacher, "teacher", ("des", "det", "qlt"))
-        if det_s.shape != det_t.shape:
-            raise ValueError(f"student['det'] {tuple(det_s.shape)} and teacher['det'] {tuple(det_t.shape)} differ: "
-                             f"both must be (B, 1, H, W) of the same image")
-        if des_s.shape[:2] != des_t.shape[:2]:
-            raise ValueError(f"student['des'] {tuple(des_s.shape)} and teacher['des'] {tuple(des_t.shape)} differ "
-                             f"in batch or descriptor size")
-
         with torch.autocast(device_type=det_s.device.type, enabled=False):
-            target_det = (det_t * qlt_t).detach()
-            cfg = self.config
-            cell = det_s.shape[2] // des_s.shape[2] if des_s.shape[2] else 1
-            if cfg.detection_target == "cell" or cfg.descriptor_target == "peak" or cfg.descriptor_cells == "held":
-                h, w = det_s.shape[2:]
-                if cell < 1 or h % cell or w % cell or (h // cell, w // cell) != tuple(des_s.shape[2:]):
-                    raise ValueError(f"cell targets need an input that is a whole number of the student's cells: "
-                                     f"student des {tuple(des_s.shape)}, det {tuple(det_s.shape)}")
-                t_max, t_idx = cell_peaks(target_det, cell)
-                held = t_max >= DETECTION_THRESHOLD
-            if cfg.descriptor_target == "peak":
-                if des_t.shape[2:] != det_t.shape[2:]:
-                    raise ValueError(f"cell targets need a stride-1 teacher for the peak descriptor: teacher des "
-                                     f"{tuple(des_t.shape)}, det {tuple(det_t.shape)}")
-                target_des = gather_at_peaks(des_t.detach(), t_idx, cell)
+            if all(k in teacher for k in CELL_TARGET_KEYS):
+                targets = self._given_cell_targets(des_s, det_s, teacher)
             else:
-                target_des = pool_teacher_descriptors(des_t.detach(), tuple(des_s.shape[2:]))
-            if cfg.descriptor_sampling == "bilinear":
-                student_des = sample_at_peaks(des_s, t_idx, cell)
-            else:
-                student_des = loss_dtype(des_s)
-            if cfg.descriptor_loss == "infonce":
-                descriptor = infonce_per_image(student_des, target_des, held, cfg.temperature)
-            elif cfg.descriptor_cells == "held":
-                weight = held.to(student_des.dtype)
-                descriptor = ((student_des - target_des).pow(2).sum(1, keepdim=True) * weight).sum() / weight.sum().clamp_min(1)
-            else:
-                descriptor = (student_des - target_des).pow(2).sum(1).mean()
-            if cfg.detection_target == "cell":
-                detection = cell_detection_loss(det_s, t_max, t_idx, held, cell)
-            else:
-                detection = binary_cross_entropy(det_s, target_det).mean()
+                targets = self._targets(des_s, det_s, teacher)
+            descriptor, detection = self._terms(des_s, det_s, *targets)
             w1, w2 = loss_dtype(self.w1), loss_dtype(self.w2)
             total = torch.exp(-w1) * descriptor + 2.0 * torch.exp(-w2) * detection + w1 + w2
 
@@ -264,6 +232,87 @@ class DistillLoss(nn.Module):
             "w2": float(self.w2.detach()),
         }
         return total, terms
+
+    def _targets(self, des_s: Tensor, det_s: Tensor, teacher: Mapping[str, Tensor]) -> tuple:
+        """``(target_det, target_des, t_max, t_idx, held, cell)`` from the teacher's maps (the cell
+        entries None where the configuration needs no cells)."""
+        des_t, det_t, qlt_t = unpack_output(teacher, "teacher", ("des", "det", "qlt"))
+        if det_s.shape != det_t.shape:
+            raise ValueError(f"student['det'] {tuple(det_s.shape)} and teacher['det'] {tuple(det_t.shape)} differ: "
+                             f"both must be (B, 1, H, W) of the same image")
+        if des_s.shape[:2] != des_t.shape[:2]:
+            raise ValueError(f"student['des'] {tuple(des_s.shape)} and teacher['des'] {tuple(des_t.shape)} differ "
+                             f"in batch or descriptor size")
+        target_det = (det_t * qlt_t).detach()
+        cfg = self.config
+        cell = det_s.shape[2] // des_s.shape[2] if des_s.shape[2] else 1
+        t_max = t_idx = held = None
+        if cfg.detection_target == "cell" or cfg.descriptor_target == "peak" or cfg.descriptor_cells == "held":
+            h, w = det_s.shape[2:]
+            if cell < 1 or h % cell or w % cell or (h // cell, w // cell) != tuple(des_s.shape[2:]):
+                raise ValueError(f"cell targets need an input that is a whole number of the student's cells: "
+                                 f"student des {tuple(des_s.shape)}, det {tuple(det_s.shape)}")
+            t_max, t_idx = cell_peaks(target_det, cell)
+            held = t_max >= DETECTION_THRESHOLD
+        if cfg.descriptor_target == "peak":
+            if des_t.shape[2:] != det_t.shape[2:]:
+                raise ValueError(f"cell targets need a stride-1 teacher for the peak descriptor: teacher des "
+                                 f"{tuple(des_t.shape)}, det {tuple(det_t.shape)}")
+            target_des = gather_at_peaks(des_t.detach(), t_idx, cell)
+        else:
+            target_des = pool_teacher_descriptors(des_t.detach(), tuple(des_s.shape[2:]))
+        return target_det, target_des, t_max, t_idx, held, cell
+
+    def _given_cell_targets(self, des_s: Tensor, det_s: Tensor, teacher: Mapping[str, Tensor]) -> tuple:
+        """The same tuple from a teacher's :func:`teacher_cell_targets` (no pixel target)."""
+        cfg = self.config
+        if cfg.detection_target != "cell" or cfg.descriptor_target != "peak":
+            raise ValueError("teacher cell targets (cell_max, cell_index, cell_des) serve only "
+                             "detection_target='cell' with descriptor_target='peak', got "
+                             f"{cfg.detection_target!r} / {cfg.descriptor_target!r}")
+        t_max, t_idx, t_des = (teacher[k] for k in CELL_TARGET_KEYS)
+        b, _, h, w = des_s.shape
+        if tuple(t_max.shape) != (b, 1, h, w) or tuple(t_idx.shape) != (b, 1, h, w) or t_des.shape != des_s.shape:
+            raise ValueError(f"teacher cell targets {tuple(t_max.shape)}, {tuple(t_idx.shape)}, {tuple(t_des.shape)} "
+                             f"do not fit the student's descriptor map {tuple(des_s.shape)}")
+        cell = det_s.shape[2] // h if h else 1
+        if cell < 1 or det_s.shape[2:] != (h * cell, w * cell):
+            raise ValueError(f"student det {tuple(det_s.shape)} is not a whole number of its {h}x{w} cells")
+        t_max = loss_dtype(t_max)
+        return None, F.normalize(loss_dtype(t_des), dim=1), t_max, t_idx.long(), t_max >= DETECTION_THRESHOLD, cell
+
+    def _terms(self, des_s, det_s, target_det, target_des, t_max, t_idx, held, cell) -> tuple[Tensor, Tensor]:
+        """The descriptor and detection terms of eq. 13 (or of the options above)."""
+        cfg = self.config
+        if cfg.descriptor_sampling == "bilinear":
+            student_des = sample_at_peaks(des_s, t_idx, cell)
+        else:
+            student_des = loss_dtype(des_s)
+        if cfg.descriptor_loss == "infonce":
+            descriptor = infonce_per_image(student_des, target_des, held, cfg.temperature)
+        elif cfg.descriptor_cells == "held":
+            weight = held.to(student_des.dtype)
+            descriptor = ((student_des - target_des).pow(2).sum(1, keepdim=True) * weight).sum() / weight.sum().clamp_min(1)
+        else:
+            descriptor = (student_des - target_des).pow(2).sum(1).mean()
+        if cfg.detection_target == "cell":
+            detection = cell_detection_loss(det_s, t_max, t_idx, held, cell)
+        else:
+            detection = binary_cross_entropy(det_s, target_det).mean()
+        return descriptor, detection
+
+
+def teacher_cell_targets(teacher: Mapping[str, Tensor], cell: int) -> dict[str, Tensor]:
+    """What the cell detection target and the peak descriptor target read of a teacher's maps, per
+    ``cell x cell`` cell: ``cell_max (B, 1, H/cell, W/cell)`` the maximum of det * qlt, ``cell_index``
+    (same shape, int64) its position in the cell (row-major), ``cell_des (B, D, H/cell, W/cell)`` the
+    unit descriptor there. 1/64 of the maps at cell 8, so a teacher bank can store them."""
+    des_t, det_t, qlt_t = unpack_output(teacher, "teacher", ("des", "det", "qlt"))
+    if des_t.shape[2:] != det_t.shape[2:] or det_t.shape[2] % cell or det_t.shape[3] % cell:
+        raise ValueError(f"teacher cell targets need stride-1 maps of whole {cell}x{cell} cells: des "
+                         f"{tuple(des_t.shape)}, det {tuple(det_t.shape)}")
+    t_max, t_idx = cell_peaks((det_t * qlt_t).float(), cell)
+    return {"cell_max": t_max, "cell_index": t_idx, "cell_des": gather_at_peaks(des_t, t_idx, cell)}
 
 
 def binary_cross_entropy(p: Tensor, target: Tensor, eps: float = 1e-6) -> Tensor:

@@ -59,5 +59,31 @@ def train_cmd(
     typer.echo(msg)
 
 
+def distill_bank_cmd(
+    config: Path = typer.Argument(..., help="LAFE distillation config (cell detection and peak descriptor targets)"),
+    overrides: Optional[List[str]] = typer.Argument(None, help="dot-list overrides, as for `astrofeat train`"),
+    out: Path = typer.Option(..., "--out", help="bank folder (resumed if it holds a partial bank of these settings)"),
+    size: int = typer.Option(..., "--size", help="training samples to store (crops of the training stream)"),
+    batch: int = typer.Option(8, "--batch", help="teacher batch size"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
+) -> None:
+    """Run a distillation config's teacher once on the first SIZE crops of its training stream and store
+    its cell targets (train/teacher_bank.py); `distill.bank=OUT` then trains LAFE from them without
+    running the teacher every step. Stops cleanly on Ctrl-C / SIGTERM; run again to finish."""
+    from astrofeat.lock import output_lock
+    from astrofeat.train.config import load_train_config
+    from astrofeat.train.teacher_bank import build_bank
+
+    cfg = load_train_config(config, list(overrides or []))
+    try:
+        with output_lock(out, "distill-bank"):
+            doc = build_bank(cfg, out, size, batch=batch, progress=progress)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
+    state = "complete" if doc["done"] >= doc["size"] else "stopped; run again to finish"
+    typer.echo(f"{out}: {doc['done']} of {doc['size']} crops ({state}); teacher {doc['teacher']}")
+
+
 def register(app: typer.Typer) -> None:
     app.command("train")(train_cmd)
+    app.command("distill-bank")(distill_bank_cmd)

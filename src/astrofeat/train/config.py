@@ -138,9 +138,12 @@ class RuntimeSection:
 @dataclass
 class DistillSection:
     """LAFE distillation (sec. III-B-2): the teacher (a shipped name or a checkpoint path) runs frozen
-    in eval mode on the teacher image; the student learns from it with the eq. 13 loss."""
+    in eval mode on the teacher image; the student learns from it with the eq. 13 loss. ``bank``: a
+    teacher bank folder (``astrofeat distill-bank``, train/teacher_bank.py) to read the teacher's cell
+    targets from instead of running it every step (validation still runs it)."""
 
     teacher: str = ""
+    bank: str = ""
 
 
 @dataclass

@@ -37,6 +37,7 @@ from astrofeat.data.torch_datasets import (PairTrainingSet, PairValidationSet, S
                                            collate, worker_init_fn)
 from astrofeat.io import atomic_write_text
 from astrofeat.stop import StopFlag
+from astrofeat.losses.distill import CELL_TARGET_KEYS
 from astrofeat.train.config import TrainConfig, build_loss, call_loss
 from astrofeat.train.logs import CsvLog, summary_writer
 from astrofeat.train.runtime import hardware_description, step_seed, use_bf16
@@ -162,6 +163,8 @@ class Trainer:
         val_crop = d.val_crop or d.crop
         if self.teacher is None:
             self.train_set = PairTrainingSet(roots, "train", d.augment, d.crop, t.seed, d.homography_pairs)
+        elif self.cfg.distill.bank:
+            self.train_set = self._bank(roots)
         else:
             self.train_set = SingleImageSet(roots, "train", d.augment, d.crop, t.seed, train=True)
         self.val_pairs = self.val_images = None
@@ -174,6 +177,24 @@ class Trainer:
             if self.teacher is not None:
                 self.val_images = SingleImageSet(val_roots, "val", d.augment, val_crop, t.seed, train=False,
                                                  max_images=d.val_max)
+
+    def _bank(self, roots: list[str]):
+        """The config's teacher bank, checked against this run: same teacher weights, crop, data, augmentation."""
+        from dataclasses import asdict
+
+        from astrofeat.train.teacher_bank import TeacherBankSet
+
+        d = self.cfg.data
+        bank = TeacherBankSet(self.cfg.distill.bank, d.augment, self.cfg.train.seed)
+        m, where = bank.manifest, Path(self.cfg.distill.bank) / "bank.json"
+        wrong = [name for name, ok in (("teacher weights", m["teacher_sha256"] == self.teacher_sha256),
+                                       ("data.crop", m["crop"] == d.crop),
+                                       ("data.datasets", m["datasets"] == [str(r) for r in roots]),
+                                       ("data.augment", m["augment"] == json.loads(json.dumps(asdict(d.augment)))))
+                 if not ok]
+        if wrong:
+            raise ValueError(f"{where}: the bank was built with other {', '.join(wrong)} than this run's config")
+        return bank
 
     def _loader(self) -> DataLoader:
         d, t = self.cfg.data, self.cfg.train
@@ -245,8 +266,11 @@ class Trainer:
             out1 = {k: v[:b] for k, v in out.items()}
             out2 = {k: v[b:] for k, v in out.items()}
             return call_loss(self.loss, out1, out2, aflow, step=t, generator=self.generator)
-        with torch.no_grad(), self._autocast():
-            t_out = self.teacher(self._prepare(batch["teacher"]))
+        if "cell_des" in batch:  # a teacher bank: the teacher's cell targets were computed beforehand
+            t_out = {k: batch[k].to(self.device, non_blocking=True) for k in CELL_TARGET_KEYS}
+        else:
+            with torch.no_grad(), self._autocast():
+                t_out = self.teacher(self._prepare(batch["teacher"]))
         with self._autocast():
             s_out = self.net(self._prepare(batch["student"]))
         return call_loss(self.loss, s_out, t_out, step=t)

@@ -1,0 +1,184 @@
+"""A teacher bank for LAFE distillation: the teacher's targets computed once, read by many steps.
+
+On a CPU the frozen teacher's forward pass is most of a distillation step (HAFE-DISK, a U-Net, on 8
+crops of 192²: 3.5 s of a 4 s step; LAFE's forward and backward: 0.45 s). With the cell detection
+target and the peak descriptor target (losses/distill.py) the loss reads only what
+:func:`~astrofeat.losses.distill.teacher_cell_targets` keeps of the teacher's maps, 1/64 of them, so
+those can be stored. ``astrofeat distill-bank CONFIG --size N --out BANK`` runs the teacher on the
+first ``N`` samples of the training stream (the same crops ``astrofeat train`` would draw, sec. III-C
+steps 1-6) and writes, per sample, the teacher's crop and its cell targets; ``distill.bank: BANK`` in
+the config then trains from the bank: sample ``m`` of the run reads entry ``m mod N`` (a fresh
+permutation per pass) with the student's own gain and noise drawn anew, so repeated crops still
+reach the student with new photometry. The geometry of the crops repeats every ``N`` samples: a
+bank trades crop variety for about 6x cheaper steps.
+
+Files in ``BANK``: ``bank.json`` (teacher path and weights SHA-256, size, crop, cell, descriptor size,
+data sets, seed, augmentation, entries done) and one ``.npy`` per array (memory-mapped):
+``image (N, 1, c, c) float16``, ``cell_max (N, 1, c/8, c/8) float32``, ``cell_index`` (same, uint8),
+``cell_des (N, D, c/8, c/8) float16``. Building is resumable (entries are flushed, then counted in
+``bank.json``) and stops cleanly on SIGINT / SIGTERM. Loading reads arrays, never pickles.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+BANK_VERSION = 1
+CELL = 8  # LAFE's stride: the student's cells
+
+
+def _arrays(size: int, crop: int, dim: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
+    h = crop // CELL
+    return {"image": (np.float16, (size, 1, crop, crop)), "cell_max": (np.float32, (size, 1, h, h)),
+            "cell_index": (np.uint8, (size, 1, h, h)), "cell_des": (np.float16, (size, dim, h, h))}
+
+
+def _manifest(cfg, roots: list[str], teacher_sha256: str, size: int, dim: int) -> dict:
+    return {"version": BANK_VERSION, "teacher": cfg.distill.teacher, "teacher_sha256": teacher_sha256,
+            "size": int(size), "crop": int(cfg.data.crop), "cell": CELL, "descriptor_dim": int(dim),
+            "datasets": [str(r) for r in roots], "seed": int(cfg.train.seed), "augment": asdict(cfg.data.augment)}
+
+
+def read_manifest(root: str | Path) -> dict:
+    """``bank.json`` of a bank folder; ValueError naming the file if it is missing or not a bank's."""
+    path = Path(root) / "bank.json"
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no teacher bank here (build one with `astrofeat distill-bank`)") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if doc.get("version") != BANK_VERSION:
+        raise ValueError(f"{path}: bank version {doc.get('version')!r}, this astrofeat reads {BANK_VERSION}")
+    return doc
+
+
+def _write_manifest(root: Path, doc: dict) -> None:
+    tmp = root / ".bank.json.tmp"
+    tmp.write_text(json.dumps(doc, indent=1, sort_keys=True))
+    os.replace(tmp, root / "bank.json")
+
+
+def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool = True) -> dict:
+    """Run ``cfg``'s teacher on samples ``0 .. size-1`` of its training stream and store their cell
+    targets in ``out``; resumes a partial bank of the same settings. Returns the manifest."""
+    from astrofeat.data.torch_datasets import SingleImageSet
+    from astrofeat.losses.distill import teacher_cell_targets
+    from astrofeat.models.registry import load, weights_fingerprint
+    from astrofeat.stop import StopFlag
+
+    if cfg.loss.name != "distill" or not cfg.distill.teacher:
+        raise ValueError("a teacher bank needs a distillation config (loss.name: distill, distill.teacher)")
+    lc = cfg.loss.config or {}
+    if lc.get("detection_target") != "cell" or lc.get("descriptor_target") != "peak":
+        raise ValueError("a teacher bank stores cell targets: the config needs loss.config.detection_target: cell "
+                         "and loss.config.descriptor_target: peak")
+    if size < 1 or cfg.data.crop % CELL:
+        raise ValueError(f"distill-bank: size must be >= 1 and data.crop a multiple of {CELL} "
+                         f"(got size {size}, crop {cfg.data.crop})")
+    if not cfg.data.datasets:
+        raise ValueError("distill-bank: the config must name its training data sets (data.datasets)")
+    out = Path(out)
+    teacher = load(cfg.distill.teacher).eval()
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    dim = int(teacher.descriptor_dim)
+    roots = list(cfg.data.datasets)
+    doc = _manifest(cfg, roots, weights_fingerprint(teacher), size, dim)
+    shapes = _arrays(size, cfg.data.crop, dim)
+    if (out / "bank.json").is_file():
+        old = read_manifest(out)
+        done = int(old.get("done", 0))
+        if {k: v for k, v in old.items() if k != "done"} != json.loads(json.dumps(doc)):
+            raise ValueError(f"{out / 'bank.json'}: a bank of other settings (teacher, size, crop, data or "
+                             f"augmentation differ); choose another --out")
+        arrays = {}
+        for k, (dt, shape) in shapes.items():
+            arrays[k] = np.load(out / f"{k}.npy", mmap_mode="r+", allow_pickle=False)
+            if arrays[k].dtype != dt or arrays[k].shape != shape:
+                raise ValueError(f"{out / (k + '.npy')}: {arrays[k].dtype} {arrays[k].shape}, expected "
+                                 f"{np.dtype(dt)} {shape}; choose another --out")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        done = 0
+        arrays = {k: np.lib.format.open_memmap(out / f"{k}.npy", mode="w+", dtype=dt, shape=shape)
+                  for k, (dt, shape) in shapes.items()}
+        _write_manifest(out, {**doc, "done": 0})
+    data = SingleImageSet(roots, "train", cfg.data.augment, cfg.data.crop, cfg.train.seed, train=True)
+    if cfg.runtime.threads:
+        torch.set_num_threads(int(cfg.runtime.threads))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=size, initial=done, desc=f"teacher bank {out.name}", unit="crop")
+    with StopFlag() as stop, torch.no_grad():
+        while done < size and not stop:
+            end = min(done + batch, size)
+            x = torch.stack([data[n]["teacher"] for n in range(done, end)])
+            targets = teacher_cell_targets(teacher(x), CELL)
+            arrays["image"][done:end] = x.numpy().astype(np.float16)
+            arrays["cell_max"][done:end] = targets["cell_max"].numpy()
+            arrays["cell_index"][done:end] = targets["cell_index"].numpy().astype(np.uint8)
+            arrays["cell_des"][done:end] = targets["cell_des"].numpy().astype(np.float16)
+            for a in arrays.values():
+                a.flush()
+            done = end
+            _write_manifest(out, {**doc, "done": done})
+            if bar is not None:
+                bar.update(end - bar.n)
+    if bar is not None:
+        bar.close()
+    return {**doc, "done": done}
+
+
+class TeacherBankSet(Dataset):
+    """Training samples from a complete teacher bank: ``set[m]`` for any sample number ``m >= 0`` returns
+    ``dict(teacher (1, c, c), student (1, c, c) float32, cell_max (1, h, w) float32, cell_index (1, h, w)
+    int64, cell_des (D, h, w) float32, index)``; entry ``m mod N`` in a fresh order each pass, the
+    student's gain and noise drawn from ``(seed, m)``."""
+
+    def __init__(self, root: str | Path, augment, seed: int = 0):
+        from astrofeat.data.torch_datasets import _Stream
+
+        self.root = Path(root)
+        self.manifest = read_manifest(self.root)
+        size, done = int(self.manifest["size"]), int(self.manifest.get("done", 0))
+        if done < size:
+            raise ValueError(f"{self.root / 'bank.json'}: {done} of {size} entries built; run "
+                             f"`astrofeat distill-bank` again with the same settings to finish it")
+        shapes = _arrays(size, int(self.manifest["crop"]), int(self.manifest["descriptor_dim"]))
+        self.arrays = {}
+        for k, (dt, shape) in shapes.items():
+            path = self.root / f"{k}.npy"
+            try:
+                a = np.load(path, mmap_mode="r", allow_pickle=False)
+            except (OSError, ValueError) as e:
+                raise ValueError(f"{path}: unreadable bank array ({e})") from None
+            if a.dtype != dt or a.shape != shape:
+                raise ValueError(f"{path}: {a.dtype} {a.shape}, expected {np.dtype(dt)} {shape}")
+            self.arrays[k] = a
+        self.cfg = augment.check()
+        self.seed = int(seed)
+        self._stream = _Stream(size, self.seed)
+
+    def __len__(self) -> int:
+        return int(self.manifest["size"])
+
+    def __getitem__(self, m: int) -> dict[str, torch.Tensor]:
+        from astrofeat.data.augment import student_view
+
+        k = self._stream(int(m))
+        image = np.asarray(self.arrays["image"][k, 0], np.float32)
+        student = student_view(image, np.random.default_rng((self.seed, 2, int(m))), self.cfg)
+        return {"teacher": torch.from_numpy(image)[None], "student": torch.from_numpy(student)[None],
+                "cell_max": torch.from_numpy(np.array(self.arrays["cell_max"][k])),
+                "cell_index": torch.from_numpy(self.arrays["cell_index"][k].astype(np.int64)),
+                "cell_des": torch.from_numpy(self.arrays["cell_des"][k].astype(np.float32)),
+                "index": torch.tensor(int(m))}
