@@ -623,3 +623,23 @@ def test_cell_targets_of_a_teacher_give_the_loss_of_its_maps(options):
         loss(dict(des=des[:, :, :3], det=det[:, :, :24]), targets)
     with pytest.raises(ValueError, match="serve only"):
         DistillLoss(DistillLossConfig())(dict(des=des, det=det), targets)
+
+
+def test_batch_negatives_contrast_every_keypoint_of_the_batch():
+    """With one image the two InfoNCE scopes agree; with two, the batch scope adds the other image's
+    keypoints as negatives (a larger loss for the same descriptors) and refuses an L2 term."""
+    from astrofeat.losses import DistillLossConfig
+    from astrofeat.losses.distill import infonce_over_batch, infonce_per_image
+
+    g = torch.Generator().manual_seed(8)
+    s = F.normalize(torch.randn(2, 16, 4, 4, generator=g), dim=1)
+    t = F.normalize(s + 0.3 * torch.randn(2, 16, 4, 4, generator=g), dim=1)
+    held = torch.rand(2, 1, 4, 4, generator=g) > 0.3
+    one = (s[:1], t[:1], held[:1], 0.1)
+    assert float(infonce_over_batch(*one)) == pytest.approx(float(infonce_per_image(*one)), rel=1e-6)
+    assert float(infonce_over_batch(s, t, held, 0.1)) > float(infonce_per_image(s, t, held, 0.1))
+    cfg = DistillLossConfig(detection_target="cell", descriptor_target="peak", descriptor_cells="held",
+                            descriptor_loss="infonce", descriptor_negatives="batch")
+    assert cfg.descriptor_negatives == "batch"
+    with pytest.raises(ValueError, match="descriptor_negatives"):
+        DistillLossConfig(descriptor_negatives="batch")

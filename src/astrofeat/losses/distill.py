@@ -79,6 +79,9 @@ class DistillLossConfig:
     # descriptor against all teacher descriptors of the image's held cells, temperature below)
     descriptor_loss: str = "l2"
     temperature: float = 0.1
+    # negatives of the InfoNCE term: the other keypoints of the same image ('image') or of the whole
+    # batch ('batch': more negatives, from other crops too)
+    descriptor_negatives: str = "image"
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple[str, ...]) -> None:
@@ -90,6 +93,9 @@ class DistillLossConfig:
         one_of("descriptor_sampling", ("cell", "bilinear"))
         one_of("descriptor_cells", ("all", "held"))
         one_of("descriptor_loss", ("l2", "infonce"))
+        one_of("descriptor_negatives", ("image", "batch"))
+        if self.descriptor_negatives != "image" and self.descriptor_loss != "infonce":
+            raise ValueError("loss.config.descriptor_negatives applies to descriptor_loss='infonce' only")
         if self.descriptor_sampling == "bilinear" and self.descriptor_target != "peak":
             raise ValueError("loss.config.descriptor_sampling='bilinear' needs descriptor_target='peak' "
                              "(a pooled target has no point to sample at)")
@@ -171,6 +177,19 @@ def infonce_per_image(des_s: Tensor, des_t: Tensor, held: Tensor, temperature: f
     if not losses:
         return des_s.sum() * 0.0
     return torch.stack(losses).sum() / held.sum().clamp_min(1)
+
+
+def infonce_over_batch(des_s: Tensor, des_t: Tensor, held: Tensor, temperature: float) -> Tensor:
+    """As :func:`infonce_per_image`, with every held cell of the batch as a negative: mean over the held
+    cells of ``-log softmax_k(<s_c, t_k> / T)[c]``, ``k`` over all held cells of all images."""
+    d = des_s.shape[1]
+    m = held[:, 0].reshape(-1)
+    if int(m.sum()) < 2:
+        return des_s.sum() * 0.0
+    s = des_s.permute(0, 2, 3, 1).reshape(-1, d)[m]  # (n, D)
+    t = des_t.permute(0, 2, 3, 1).reshape(-1, d)[m]
+    logits = s @ t.t() / temperature
+    return F.cross_entropy(logits, torch.arange(logits.shape[0], device=logits.device))
 
 
 def cell_detection_loss(det_s: Tensor, t_max: Tensor, t_idx: Tensor, held: Tensor, cell: int, eps: float = 1e-6
@@ -289,7 +308,8 @@ class DistillLoss(nn.Module):
         else:
             student_des = loss_dtype(des_s)
         if cfg.descriptor_loss == "infonce":
-            descriptor = infonce_per_image(student_des, target_des, held, cfg.temperature)
+            contrast = infonce_over_batch if cfg.descriptor_negatives == "batch" else infonce_per_image
+            descriptor = contrast(student_des, target_des, held, cfg.temperature)
         elif cfg.descriptor_cells == "held":
             weight = held.to(student_des.dtype)
             descriptor = ((student_des - target_des).pow(2).sum(1, keepdim=True) * weight).sum() / weight.sum().clamp_min(1)
