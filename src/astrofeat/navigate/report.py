@@ -36,7 +36,7 @@ def markdown_table(rows: list[dict]) -> str:
 
 def plot_trajectories(path: Path, results: list[dict]) -> None:
     """Truth and every method's aligned trajectories, top (x-y) and side (x-z) views in body radii-free
-    metres, and the VO position error along the sequence."""
+    metres (VO solid, SfM dashed, one colour per method), and the VO position error along the sequence."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -44,19 +44,21 @@ def plot_trajectories(path: Path, results: list[dict]) -> None:
 
     fig, ax = plt.subplots(1, 3, figsize=(16, 5))
     truth = results[0]["_tracks"]["truth"]
+    colours = {r["method"]: f"C{k % 10}" for k, r in enumerate(results)}  # one colour per method in every panel
     for a, (i, j, lab) in zip(ax[:2], ((0, 1, "x-y"), (0, 2, "x-z"))):
         a.plot(truth[:, i], truth[:, j], "k-", lw=2.5, label="truth")
         for r in results:
             for kind, style in (("vo", "-"), ("sfm", "--")):
                 c = r["_tracks"].get(kind)
                 if c is not None and np.isfinite(c).any():
-                    a.plot(c[:, i], c[:, j], style, lw=1.2, label=f"{r['method']} {kind.upper()}")
+                    a.plot(c[:, i], c[:, j], style, color=colours[r["method"]], lw=1.2,
+                           label=f"{r['method']} {kind.upper()}")
         a.set_title(f"camera centres, body frame ({lab}), m")
         a.set_aspect("equal", adjustable="datalim")
     for r in results:
         c = r["_tracks"]["vo"]
         e = 100 * np.linalg.norm(c - truth, axis=1) / np.mean(np.linalg.norm(truth, axis=1))
-        ax[2].plot(e, label=r["method"])
+        ax[2].plot(e, color=colours[r["method"]], label=r["method"])
     ax[2].set_xlabel("frame")
     ax[2].set_ylabel("VO position error, % of mean range")
     ax[2].set_yscale("log")
