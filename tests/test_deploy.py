@@ -301,7 +301,9 @@ def test_extract_resumes_after_a_kill(lafe, tmp_path: Path) -> None:
         partial = set()
         h.visititems(lambda n, o: partial.add(n) if isinstance(o, h5py.Group) and "image_size" in o else None)
     partial.discard(STAGING)
-    assert 40 <= len(partial) < 200 and partial <= names
+    # the bar counts part0/corrupt.png (first in sorted order), which writes no group: every other image
+    # the bar had counted is in the file
+    assert done_seen - 1 <= len(partial) < 200 and partial <= names
     _check_hloc(out, partial)
     run = subprocess.run([*_extract_cmd(lafe["onnx"], folder, out), "--no-progress"], capture_output=True,
                          text=True, env=env, timeout=300)
