@@ -456,15 +456,14 @@ def test_teacher_bank_holds_the_teachers_targets_resumes_and_trains(tiny, teache
     data = SingleImageSet([str(tiny)], "train", cfg.data.augment, cfg.data.crop, cfg.train.seed, train=True)
     net = load(teacher).eval()
     banked = TeacherBankSet(full, cfg.data.augment, cfg.train.seed)
-    for n in range(5):
+    for n in range(5):  # entry n of the bank is sample n of the stream
         x = data[n]["teacher"][None]
         with torch.no_grad():
             want = teacher_cell_targets(net(x), 8)
-        k = n  # entry n of the bank is sample n of the stream
-        np.testing.assert_allclose(banked.arrays["image"][k, 0], x[0, 0].numpy(), atol=1e-3)
-        np.testing.assert_array_equal(banked.arrays["cell_index"][k], want["cell_index"][0].numpy())
-        np.testing.assert_allclose(banked.arrays["cell_max"][k], want["cell_max"][0].numpy(), rtol=1e-6)
-        np.testing.assert_allclose(banked.arrays["cell_des"][k], want["cell_des"][0].numpy(), atol=1e-3)
+        np.testing.assert_allclose(banked.arrays["image"][n, 0], x[0, 0].numpy(), atol=1e-3)
+        np.testing.assert_array_equal(banked.arrays["cell_index"][n], want["cell_index"][0].numpy())
+        np.testing.assert_allclose(banked.arrays["cell_max"][n], want["cell_max"][0].numpy(), rtol=1e-6)
+        np.testing.assert_allclose(banked.arrays["cell_des"][n], want["cell_des"][0].numpy(), atol=1e-3)
     item = banked[7]
     assert item["student"].shape == item["teacher"].shape == (1, 64, 64)
     assert item["cell_des"].shape == (128, 8, 8) and item["cell_index"].dtype == torch.int64
