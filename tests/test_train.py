@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -451,8 +452,20 @@ def test_teacher_bank_holds_the_teachers_targets_resumes_and_trains(tiny, teache
     assert build_bank(cfg, full, 5, batch=2, progress=False)["done"] == 5  # resumes at entry 2
     for k, a in before.items():
         np.testing.assert_array_equal(np.load(full / f"{k}.npy"), a)
-    with pytest.raises(ValueError, match="other settings"):
+    with pytest.raises(ValueError, match="only grows"):
         build_bank(cfg, full, 4, progress=False)
+    other_seed = config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS, **{"train.seed": 3})
+    with pytest.raises(ValueError, match="bank.json.*other settings"):
+        build_bank(other_seed, full, 5, progress=False)
+    grown = tmp_path / "grown"
+    shutil.copytree(full, grown)
+    assert build_bank(cfg, grown, 7, batch=2, progress=False)["done"] == 7  # grows: entries 0-4 kept
+    assert build_bank(cfg, tmp_path / "fresh7", 7, batch=3, progress=False)["done"] == 7
+    for k, a in before.items():
+        g = np.load(grown / f"{k}.npy")
+        assert g.shape[0] == 7 and not list(grown.glob("*.grow"))
+        np.testing.assert_array_equal(g[:5], a)
+        np.testing.assert_array_equal(g, np.load(tmp_path / "fresh7" / f"{k}.npy"))
     data = SingleImageSet([str(tiny)], "train", cfg.data.augment, cfg.data.crop, cfg.train.seed, train=True)
     net = load(teacher).eval()
     banked = TeacherBankSet(full, cfg.data.augment, cfg.train.seed)

@@ -65,9 +65,31 @@ def _write_manifest(root: Path, doc: dict) -> None:
     os.replace(tmp, root / "bank.json")
 
 
+def _grow(out: Path, shapes: dict, old_size: int, doc: dict) -> None:
+    """Enlarge a bank to ``doc['size']`` entries keeping its first ``old_size``: the grown arrays are
+    written beside the old ones (``*.npy.grow``), then the manifest names the new size, then they
+    replace the old files (:func:`_finish_growth`), so a kill at any point leaves a bank that resumes."""
+    for k, (dt, shape) in shapes.items():
+        src = np.load(out / f"{k}.npy", mmap_mode="r", allow_pickle=False)
+        if src.shape[0] != old_size or src.shape[1:] != shape[1:]:
+            raise ValueError(f"{out / (k + '.npy')}: shape {src.shape} does not match bank.json; choose another --out")
+        dst = np.lib.format.open_memmap(out / f"{k}.npy.grow", mode="w+", dtype=dt, shape=shape)
+        dst[:old_size] = src
+        dst.flush()
+        del dst, src
+    _write_manifest(out, doc)
+
+
+def _finish_growth(out: Path, shapes: dict) -> None:
+    for k in shapes:
+        if (out / f"{k}.npy.grow").is_file():
+            os.replace(out / f"{k}.npy.grow", out / f"{k}.npy")
+
+
 def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool = True) -> dict:
     """Run ``cfg``'s teacher on samples ``0 .. size-1`` of its training stream and store their cell
-    targets in ``out``; resumes a partial bank of the same settings. Returns the manifest."""
+    targets in ``out``; resumes a partial bank of the same settings, and grows a smaller one (its
+    entries are kept: sample ``n`` is the same crop whatever the size). Returns the manifest."""
     from astrofeat.data.torch_datasets import SingleImageSet
     from astrofeat.losses.distill import teacher_cell_targets
     from astrofeat.models.registry import load, weights_fingerprint
@@ -95,9 +117,16 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
     if (out / "bank.json").is_file():
         old = read_manifest(out)
         done = int(old.get("done", 0))
-        if {k: v for k, v in old.items() if k != "done"} != json.loads(json.dumps(doc)):
-            raise ValueError(f"{out / 'bank.json'}: a bank of other settings (teacher, size, crop, data or "
+        same = json.loads(json.dumps({**doc, "size": None}))
+        if {k: v for k, v in old.items() if k != "done"} | {"size": None} != same:
+            raise ValueError(f"{out / 'bank.json'}: a bank of other settings (teacher, crop, data or "
                              f"augmentation differ); choose another --out")
+        if int(old["size"]) > size:
+            raise ValueError(f"{out / 'bank.json'}: holds {old['size']} entries, more than --size {size}; "
+                             f"a bank only grows (sample n is the same crop whatever the size)")
+        if int(old["size"]) < size:
+            _grow(out, shapes, int(old["size"]), {**doc, "done": done})
+        _finish_growth(out, shapes)
         arrays = {}
         for k, (dt, shape) in shapes.items():
             arrays[k] = np.load(out / f"{k}.npy", mmap_mode="r+", allow_pickle=False)
