@@ -6,7 +6,8 @@ import math
 import pytest
 import torch
 
-from astrofeat.models.backbones import (backbone_spec, build_classifier, build_truncated, truncated_blocks)
+from astrofeat.models.backbones import (Stride4Stem, backbone_spec, build_classifier, build_truncated, stride4_split,
+                                        truncated_blocks)
 from astrofeat.models.blocks import GIRB, GIRBConfig, SqueezeExcitation, make_divisible, softplus_score
 from astrofeat.models.profile import count_parameters
 
@@ -44,6 +45,27 @@ def test_truncated_backbone_stride8_and_widened(name: str, blocks: int, width: i
     assert net[0][0].in_channels == 1  # grayscale stem
     with torch.no_grad():
         assert net(torch.rand(2, 1, 64, 72)).shape == (2, width, 8, 9)
+
+
+@pytest.mark.parametrize("name, first, c4", [("mn2", 3, 24), ("mn3", 3, 24), ("en0", 3, 24)])
+def test_stride4_stem_replaces_everything_up_to_stride_4(name: str, first: int, c4: int) -> None:
+    """stem="s4": one 6x6 stride-4 convolution and a 1x1 projection to the stride-4 blocks' width in
+    place of the stem and those blocks; the stride-8 blocks and the output are the same."""
+    cfgs = truncated_blocks(backbone_spec(name))
+    assert stride4_split(cfgs) == first and cfgs[first - 1].out_channels == c4 and cfgs[first].stride == 2
+    ref = build_truncated(name, in_channels=1)
+    net = build_truncated(name, in_channels=1, stem="s4", stem_channels=40).eval()
+    assert isinstance(net[0], Stride4Stem) and net.first_block == first and len(net) == len(ref) - first
+    conv = net[0][0]
+    assert (conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride) == (1, 40, (6, 6), (4, 4))
+    assert net[0][3].out_channels == c4
+    for a, b in zip(list(net)[1:], list(ref)[first + 1:]):
+        assert a.cfg == b.cfg
+    with torch.no_grad():
+        assert net[0](torch.rand(1, 1, 64, 72)).shape == (1, c4, 16, 18)
+        assert net(torch.rand(2, 1, 64, 72)).shape == (2, net.out_channels, 8, 9)
+    with pytest.raises(ValueError, match="unknown stem"):
+        build_truncated(name, stem="s2")
 
 
 def test_truncation_rejects_unreachable_stride() -> None:

@@ -423,6 +423,30 @@ def test_sparse_descriptor_head_gives_the_dense_graphs_features(lafe) -> None:
     assert set(maps) == {"det", "qlt", "feat"} and maps["feat"].shape[1:] == (12, 16)
 
 
+def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path) -> None:
+    """LAFE with the stride-4 stem (model.config.stem=s4): ORT equals torch on the dense maps, the
+    descriptor head is found and run on cells only, and the keypoints are the torch path's."""
+    torch.manual_seed(1)
+    model = build("lafe", overrides=["stem=s4"]).eval()
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.1, 0.1)
+            m.running_var.uniform_(0.5, 1.5)
+    with torch.no_grad():
+        model.detector.weight.mul_(30.0)
+    ckpt = save_checkpoint(model, tmp_path / "s4", {"notes": "random, for tests"})
+    export_model(ckpt, tmp_path / "s4.onnx", exporter="torchscript")
+    oex = OnnxExtractor(tmp_path / "s4.onnx", SINGLE, threads=1)
+    assert oex.head is not None and oex.stride == 8
+    tex = DenseExtractor(model, SINGLE)
+    x = resize_image(_image(96, 128, seed=5), 128, 96)
+    a, b = tex.dense_maps(x), OnnxExtractor(tmp_path / "s4.onnx", SINGLE, threads=1, sparse_head=False).dense_maps(x)
+    for k in ("des", "det"):
+        assert float(np.abs(a[k].reshape(b[k].shape) - b[k]).max()) < 1e-4, k
+    img = _image(200, 184, seed=6)
+    assert_same_features(tex.extract(img), oex.extract(img))
+
+
 def test_graphs_without_the_head_pattern_run_whole(tmp_path: Path) -> None:
     import onnx
 

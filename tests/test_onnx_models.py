@@ -18,12 +18,13 @@ ort = pytest.importorskip("onnxruntime")
 torch.set_num_threads(2)
 
 # every distinct network graph: the two U-Net heads, R2D2-VGG gray / RGB with softmax head, and the
-# three LAFE backbones (lafe = lafe-mn3 without descriptor SE, lafe-sm = lafe-mn2; SE covered on mn3)
-CASES = {"hafe-r2d2": [], "r2d2-orig": [], "lafe-mn3": ["desc_se=true"],
+# three LAFE backbones (lafe = lafe-mn3 without descriptor SE, lafe-sm = lafe-mn2; SE covered on mn3),
+# and LAFE with the stride-4 stem
+CASES = {"hafe-r2d2": [], "r2d2-orig": [], "lafe-mn3": ["desc_se=true"], "lafe": ["stem=s4"],
          "hafe-disk": [], "r2d2-vgg": [], "lafe-mn2": [], "lafe-en0": []}
 # torch.export with symbolic shapes costs 5-25 s of CPU per network (the TorchScript exporter < 2 s):
 # the default run exports one graph of each family with torch.export, `-m slow` the others
-SLOW_DYNAMO = {"hafe-disk", "r2d2-vgg", "lafe-mn2", "lafe-en0"}
+SLOW_DYNAMO = {"hafe-disk", "r2d2-vgg", "lafe-mn2", "lafe-en0", "lafe"}
 CHECKS = [(1, 64, 72), (3, 72, 80)]  # batch and sizes other than the batch-2 64x64 export example;
 # 72 is not a multiple of 16, so the U-Net's internal padding runs with symbolic sizes
 

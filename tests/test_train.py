@@ -510,3 +510,50 @@ def test_teacher_bank_holds_the_teachers_targets_resumes_and_trains(tiny, teache
         Trainer(other, tmp_path / "run2")
     with pytest.raises(ValueError, match="cell targets"):
         build_bank(config(tiny, "lafe", "distill", steps=4, teacher=teacher), tmp_path / "bad", 2, progress=False)
+
+
+def test_stem_transfer_keeps_the_rest_and_learns_the_old_stride4_features(tiny, teacher, tmp_path):
+    """`stem-transfer`: the s4-stem LAFE holds the source's stride-8 blocks and heads bit for bit, its
+    stem learns the source's stride-4 features from the bank's crops (error falls), and the result is
+    a checkpoint that loads with stem s4 and trains from `train.init`."""
+    from astrofeat.models.registry import build, load, save_checkpoint
+    from astrofeat.train.stem_transfer import stem_transfer_model, transfer_stem
+    from astrofeat.train.teacher_bank import build_bank
+
+    bank = tmp_path / "bank"
+    build_bank(config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS), bank, 6, progress=False)
+    torch.manual_seed(0)
+    source = build("lafe").train()
+    with torch.no_grad():  # BN statistics of real crops, as a trained network has
+        for _ in range(20):
+            source(torch.from_numpy(np.load(bank / "image.npy").astype(np.float32)))
+    source.eval()
+    new, old = stem_transfer_model(source, stem_channels=16)
+    assert new.config.stem == "s4" and len(old) == 1 + new.backbone.first_block
+    src = source.state_dict()
+    first = new.backbone.first_block
+    for k, v in new.state_dict().items():
+        if k.startswith("backbone.0."):
+            continue
+        if k.startswith("backbone."):
+            i, rest = k.split(".", 2)[1:]
+            k = f"backbone.{int(i) + first}.{rest}"
+        assert torch.equal(v, src[k]), k
+    log: list = []
+    net = transfer_stem(source, bank, steps=120, batch=4, lr=3e-3, stem_channels=16, progress=False, log=log)
+    assert log[-1][2] < 0.8 * log[0][2]  # relative feature error falls
+    assert all(torch.equal(v, new.state_dict()[k]) for k, v in net.state_dict().items() if not k.startswith("backbone.0."))
+    ckpt = save_checkpoint(net, tmp_path / "s4")
+    again = load(ckpt)
+    x = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(again(x)["det"], net(x)["det"])
+    assert again.config.stem == "s4" and again.config.stem_channels == 16
+    with pytest.raises(ValueError, match="backbone's own stem"):
+        stem_transfer_model(net)
+    run_cfg = config(tiny, "lafe", "distill", steps=2, teacher=teacher, **CELL_LOSS,
+                     **{"distill.bank": str(bank), "train.init": str(ckpt), "model.config.stem": "s4",
+                        "model.config.stem_channels": 16, "train.val_every": 100})
+    trainer = Trainer(run_cfg, tmp_path / "run")
+    trainer.fit()
+    assert trainer.step == 2

@@ -154,19 +154,68 @@ def truncated_blocks(spec: BackboneSpec, stride: int = 8, last_width: int | None
     return tuple(kept)
 
 
-class TruncatedBackbone(nn.Sequential):
-    """Stem + the GIRBs of :func:`truncated_blocks`: (B, in_channels, H, W) -> (B, C, H/8, W/8)."""
+STEMS = ("backbone", "s4")
 
-    def __init__(self, name: str, in_channels: int = 1, stride: int = 8, last_width: int | None = None) -> None:
+
+class Stride4Stem(nn.Sequential):
+    """A stride-4 stem in one step: 6x6 convolution, stride 4 (BN, hard-swish) to ``hidden`` channels,
+    then a 1x1 convolution (BN, linear, as a GIRB's projection) to ``out_channels``.
+    (B, C_in, H, W) -> (B, out_channels, H/4, W/4).
+
+    It stands in for a backbone's stem and every block up to stride 4 (MobileNetV3-Large: the stem
+    and three GIRBs, whose 16- and 64-channel maps at H/2 are ~40 % of LAFE's time at 512² on a CPU
+    although they hold a tenth of its weights): no tensor is ever larger than the input image, and the
+    4x4 pixel blocks are read once. Padding 2 centres output ``i`` at input pixel ``4 i + 0.5``, next to
+    the backbone stem's ``4 i``, so the stride-8 blocks after it see the geometry they were trained on.
+    """
+
+    def __init__(self, in_channels: int, hidden: int, out_channels: int) -> None:
+        super().__init__(
+            nn.Conv2d(in_channels, hidden, 6, 4, 2, bias=False), nn.BatchNorm2d(hidden), make_activation("hardswish"),
+            nn.Conv2d(hidden, out_channels, 1, bias=False), nn.BatchNorm2d(out_channels),
+        )
+
+
+def stride4_split(blocks: tuple[GIRBConfig, ...]) -> int:
+    """Index of the first of ``blocks`` (after the stride-2 stem) that takes the map below stride 4."""
+    total = 2
+    for i, b in enumerate(blocks):
+        if total * b.stride > 4:
+            return i
+        total *= b.stride
+    raise ValueError("the backbone never goes below stride 4")
+
+
+class TruncatedBackbone(nn.Sequential):
+    """Stem + the GIRBs of :func:`truncated_blocks`: (B, in_channels, H, W) -> (B, C, H/8, W/8).
+
+    ``stem="backbone"``: the network's own 3x3 stride-2 stem and all its blocks (the paper's LAFE);
+    ``stem="s4"``: a :class:`Stride4Stem` of ``stem_channels`` hidden channels in place of the stem and
+    the blocks up to stride 4 (``self.first_block`` = index of the first backbone block kept)."""
+
+    def __init__(self, name: str, in_channels: int = 1, stride: int = 8, last_width: int | None = None,
+                 stem: str = "backbone", stem_channels: int = 48) -> None:
+        if stem not in STEMS:
+            raise ValueError(f"unknown stem {stem!r}; expected one of {STEMS}")
         spec = backbone_spec(name)
         blocks = truncated_blocks(spec, stride, last_width)
-        super().__init__(ConvNormAct(in_channels, spec.stem_channels, 3, 2, activation=spec.stem_activation),
-                         *(GIRB(b) for b in blocks))
+        if stem == "s4":
+            first = stride4_split(blocks)
+            if first == 0:
+                raise ValueError(f"{name}: no block at stride 2-4 for the s4 stem to replace")
+            head = Stride4Stem(in_channels, stem_channels, blocks[first - 1].out_channels)
+        else:
+            first = 0
+            head = ConvNormAct(in_channels, spec.stem_channels, 3, 2, activation=spec.stem_activation)
+        super().__init__(head, *(GIRB(b) for b in blocks[first:]))
         self.spec = spec
         self.stride = stride
+        self.first_block = first
         self.out_channels = blocks[-1].out_channels
 
 
-def build_truncated(name: str, in_channels: int = 1, stride: int = 8, last_width: int | None = None) -> TruncatedBackbone:
-    """LAFE's backbone: ``name`` truncated at ``stride``, last layer widened (sec. III-B-1)."""
-    return TruncatedBackbone(name, in_channels, stride, last_width)
+def build_truncated(name: str, in_channels: int = 1, stride: int = 8, last_width: int | None = None,
+                    stem: str = "backbone", stem_channels: int = 48) -> TruncatedBackbone:
+    """LAFE's backbone: ``name`` truncated at ``stride``, last layer widened (sec. III-B-1); ``stem``
+    as :class:`TruncatedBackbone`."""
+    return TruncatedBackbone(name, in_channels, stride, last_width, stem, stem_channels)

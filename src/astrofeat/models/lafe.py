@@ -27,7 +27,11 @@ from astrofeat.models.blocks import ACTIVATIONS, GIRB, GIRBConfig, make_divisibl
 class LafeConfig:
     """LAFE: ``backbone`` in {mn2, mn3, en0} and ``desc_se`` are the two searched choices (Table 6);
     the descriptor-head GIRB has ``desc_channels`` outputs, expansion ``desc_expansion``, kernel
-    ``desc_kernel`` and activation ``desc_activation`` (Fig. 4: hard-swish or ReLU6)."""
+    ``desc_kernel`` and activation ``desc_activation`` (Fig. 4: hard-swish or ReLU6). ``stem``:
+    ``"backbone"`` (the paper's: the backbone's own stem and blocks) or ``"s4"`` (not in the paper: a
+    6x6 stride-4 convolution of ``stem_channels`` channels and a 1x1 projection in place of everything
+    up to stride 4, :class:`~astrofeat.models.backbones.Stride4Stem`; ~1.8x faster at 512² with
+    ONNX Runtime on one core, docs/deployment.md)."""
 
     backbone: str = "mn3"
     desc_se: bool = False
@@ -36,6 +40,8 @@ class LafeConfig:
     desc_expansion: int = 6
     desc_kernel: int = 3
     desc_activation: str = "hardswish"
+    stem: str = "backbone"
+    stem_channels: int = 48
 
 
 def descriptor_girb(backbone: str, c_in: int, cfg: LafeConfig) -> GIRBConfig:
@@ -68,7 +74,8 @@ class LAFE(DenseFeatureNet):
         self.config = cfg
         self.descriptor_dim = cfg.descriptor_dim
         self.native_multiple = self.stride
-        self.backbone = build_truncated(cfg.backbone, in_channels=1, stride=self.stride)
+        self.backbone = build_truncated(cfg.backbone, in_channels=1, stride=self.stride, stem=cfg.stem,
+                                        stem_channels=cfg.stem_channels)
         c = self.backbone.out_channels
         self.detector = nn.Conv2d(c, self.cell * self.cell, 1)
         self.descriptor = nn.Sequential(GIRB(descriptor_girb(cfg.backbone, c, cfg)),

@@ -84,6 +84,46 @@ def distill_bank_cmd(
     typer.echo(f"{out}: {doc['done']} of {doc['size']} crops ({state}); teacher {doc['teacher']}")
 
 
+def stem_transfer_cmd(
+    source: str = typer.Argument(..., help="a LAFE: shipped name (lafe, lafe-sm) or checkpoint folder"),
+    bank: Path = typer.Option(..., "--bank", help="teacher bank whose crops train the stem (`astrofeat distill-bank`)"),
+    out: Path = typer.Option(..., "--out", help="checkpoint folder to write (for train.init)"),
+    steps: int = typer.Option(1500, "--steps", help="optimiser steps"),
+    batch: int = typer.Option(16, "--batch", help="crops per step"),
+    lr: float = typer.Option(3e-3, "--lr", help="Adam learning rate (cosine decay)"),
+    stem_channels: int = typer.Option(48, "--stem-channels", help="hidden channels of the stride-4 stem"),
+    threads: int = typer.Option(0, "--threads", help="torch threads (0 = torch's default)"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
+) -> None:
+    """Make the fast-stem LAFE (model.config.stem=s4) of SOURCE: its stride-8 blocks and heads, and a
+    stride-4 stem trained to reproduce SOURCE's stride-4 features on the bank's crops
+    (train/stem_transfer.py). Distil the result with `train.init=OUT model.config.stem=s4`."""
+    import torch
+
+    from astrofeat.lock import output_lock
+    from astrofeat.models.registry import load, save_checkpoint
+    from astrofeat.train.stem_transfer import transfer_stem
+
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        src = load(source)
+        log: list = []
+        with output_lock(out, "stem-transfer"):
+            net = transfer_stem(src, bank, steps=steps, batch=batch, lr=lr, stem_channels=stem_channels,
+                               progress=progress, log=log)
+            notes = (f"stem-transfer from {source}: stride-4 stem ({stem_channels} channels) regressed on "
+                     f"{bank} for {steps} steps of {batch} crops, lr {lr}; final relative feature error "
+                     f"{log[-1][2]:.4f}" if log else "")
+            save_checkpoint(net, out, meta={"steps": steps, "notes": notes})
+    except (ValueError, FileNotFoundError) as e:
+        raise typer.BadParameter(str(e)) from None
+    for step, loss, rel in log[::max(1, len(log) // 6)] + log[-1:]:
+        typer.echo(f"step {step}: loss {loss:.5g}, relative error {rel:.4f}")
+    typer.echo(f"{out}: LAFE with stem s4 ({sum(p.numel() for p in net.parameters())} parameters)")
+
+
 def register(app: typer.Typer) -> None:
     app.command("train")(train_cmd)
     app.command("distill-bank")(distill_bank_cmd)
+    app.command("stem-transfer")(stem_transfer_cmd)

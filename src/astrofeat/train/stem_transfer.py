@@ -1,0 +1,116 @@
+"""A faster LAFE from a trained one: a new stem regressed onto the old network's stride-4 features.
+
+``astrofeat stem-transfer SOURCE --bank BANK --out CKPT`` builds the LAFE of ``SOURCE``'s
+configuration with ``stem="s4"`` (:class:`~astrofeat.models.backbones.Stride4Stem` in place of the
+backbone's stem and its blocks up to stride 4), copies every other weight (the stride-8 blocks, the
+detection and descriptor heads) and trains only the new stem, the rest frozen, to reproduce the old
+layers' output on the teacher bank's crops:
+
+    L = mean ||stem_new(x) - layers_old(x)||²      over (B, C, H/4, W/4)
+
+so the network starts its distillation close to the one it replaces (block-wise replacement, as in
+network compression by layer substitution) instead of from random features feeding trained blocks.
+The result is a checkpoint for ``train.init``; the distillation from the bank then trains all of it.
+The crops are the bank's ``image`` array (``(N, 1, c, c)`` float16): no teacher runs here.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def stem_transfer_model(source, stem_channels: int = 48) -> tuple[nn.Module, nn.Module]:
+    """``(new, old_layers)``: the ``stem="s4"`` LAFE of ``source``'s config with every weight but the
+    stem copied from ``source`` (a LAFE of ``stem="backbone"``), and the source's layers the stem
+    replaces (stem + blocks up to stride 4), frozen."""
+    from astrofeat.models.registry import build
+
+    if type(source).__name__ != "LAFE" or getattr(source.config, "stem", "backbone") != "backbone":
+        raise ValueError(f"stem-transfer needs a LAFE with the backbone's own stem, got "
+                         f"{type(source).__name__} (stem {getattr(getattr(source, 'config', None), 'stem', '?')!r})")
+    new = build(source.arch_name, replace(source.config, stem="s4", stem_channels=stem_channels))
+    first = new.backbone.first_block
+    old_modules = list(source.backbone)
+    new_state = new.state_dict()
+    for k, v in source.state_dict().items():
+        if k.startswith("backbone."):
+            idx, rest = k.split(".", 2)[1:]
+            idx = int(idx)
+            if idx <= first:  # the stem (0) and blocks 1..first, replaced
+                continue
+            k = f"backbone.{idx - first}.{rest}"
+        if new_state[k].shape != v.shape:
+            raise ValueError(f"stem-transfer: {k} has shape {tuple(v.shape)} in the source, "
+                             f"{tuple(new_state[k].shape)} in the new network")
+        new_state[k] = v.clone()
+    new.load_state_dict(new_state)
+    old = nn.Sequential(*old_modules[:first + 1]).eval()
+    for p in old.parameters():
+        p.requires_grad_(False)
+    return new, old
+
+
+def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, lr: float = 3e-3,
+                  stem_channels: int = 48, seed: int = 0, progress: bool = True, log: list | None = None) -> nn.Module:
+    """Train the new stem of :func:`stem_transfer_model` on the bank's crops (Adam, cosine decay to
+    0.01 lr; the other weights frozen and left bit-identical). Returns the new network in eval mode;
+    ``log`` (if given) receives ``(step, loss, relative error)`` every 50 steps, the relative error
+    being ``||new - old|| / ||old||`` on that batch."""
+    from astrofeat.train.teacher_bank import read_manifest
+
+    new, old = stem_transfer_model(source, stem_channels)
+    doc = read_manifest(bank)
+    if int(doc.get("done", 0)) < int(doc["size"]):
+        raise ValueError(f"{Path(bank) / 'bank.json'}: {doc.get('done', 0)} of {doc['size']} entries built")
+    images = np.load(Path(bank) / "image.npy", mmap_mode="r", allow_pickle=False)
+    stem = new.backbone[0]
+    for p in new.parameters():
+        p.requires_grad_(False)
+    for p in stem.parameters():
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(stem.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * s / steps)))
+    rng = np.random.default_rng(seed)
+    stem.train()
+    with torch.no_grad():  # data-dependent start: the projection's BN gives each channel the target's mean and spread
+        idx = np.sort(rng.choice(len(images), size=min(64, len(images)), replace=False))
+        target = old(torch.from_numpy(np.asarray(images[idx], np.float32)))
+        norm = stem[-1]
+        norm.weight.copy_(target.std(dim=(0, 2, 3)).clamp_min(1e-3))
+        norm.bias.copy_(target.mean(dim=(0, 2, 3)))
+        if log is not None:
+            out = stem(torch.from_numpy(np.asarray(images[idx], np.float32)))
+            log.append((0, float(torch.mean((out - target) ** 2)),
+                        float(torch.linalg.vector_norm(out - target) / torch.linalg.vector_norm(target).clamp_min(1e-12))))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=steps, desc="stem transfer", unit="step")
+    for step in range(1, steps + 1):
+        idx = np.sort(rng.choice(len(images), size=min(batch, len(images)), replace=False))
+        x = torch.from_numpy(np.asarray(images[idx], np.float32))
+        if rng.random() < 0.5:  # the bank's crops are the teacher's view; flips add variety for free
+            x = x.flip(-1)
+        with torch.no_grad():
+            target = old(x)
+        out = stem(x)
+        loss = torch.mean((out - target) ** 2)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if log is not None and (step % 50 == 0 or step == steps):
+            rel = float(torch.linalg.vector_norm(out.detach() - target) / torch.linalg.vector_norm(target).clamp_min(1e-12))
+            log.append((step, float(loss.detach()), rel))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(loss):.4g}")
+    if bar is not None:
+        bar.close()
+    return new.eval()
