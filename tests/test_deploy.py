@@ -424,14 +424,16 @@ def test_sparse_descriptor_head_gives_the_dense_graphs_features(lafe) -> None:
 
 
 def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path) -> None:
-    """LAFE with the stride-4 stem (model.config.stem=s4): ORT equals torch on the dense maps, the
+    """LAFE with the stride-4 stem and the GIRB detection block (model.config.stem=s4,
+    det_head=girb): ORT equals torch on the dense maps, the
     descriptor head is found and run on cells only, and the keypoints are the torch path's."""
     torch.manual_seed(1)
-    model = build("lafe", overrides=["stem=s4"]).eval()
+    model = build("lafe", overrides=["stem=s4", "det_head=girb"]).eval()
     for m in model.modules():
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.uniform_(-0.1, 0.1)
             m.running_var.uniform_(0.5, 1.5)
+            m.weight.data.uniform_(0.5, 1.5)  # the det block's zero-initialised scale too
     with torch.no_grad():
         model.detector.weight.mul_(30.0)
     ckpt = save_checkpoint(model, tmp_path / "s4", {"notes": "random, for tests"})

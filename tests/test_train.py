@@ -557,3 +557,29 @@ def test_stem_transfer_keeps_the_rest_and_learns_the_old_stride4_features(tiny, 
     trainer = Trainer(run_cfg, tmp_path / "run")
     trainer.fit()
     assert trainer.step == 2
+
+
+def test_a_det_block_starts_as_the_identity_from_a_lafe_without_one(tiny, teacher, tmp_path):
+    """det_head=girb from a conv-head LAFE: the start computes the same maps, events.csv says which
+    tensors started fresh, and a start that lacks anything else is still refused."""
+    from astrofeat.models.registry import build, save_checkpoint
+
+    torch.manual_seed(0)
+    start = build("lafe").eval()
+    ckpt = save_checkpoint(start, tmp_path / "conv_head")
+    cfg = config(tiny, "lafe", "distill", steps=1, teacher=teacher, **CELL_LOSS,
+                 **{"train.init": str(ckpt), "model.config.det_head": "girb", "train.val_every": 100})
+    trainer = Trainer(cfg, tmp_path / "run")
+    net = trainer.model.eval()
+    x = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        a, b = start(x), net(x)
+    assert isinstance(net.det_block, torch.nn.Module) and sum(p.numel() for p in net.det_block.parameters()) > 0
+    torch.testing.assert_close(a["det"], b["det"], rtol=0, atol=0)
+    torch.testing.assert_close(a["des"], b["des"], rtol=0, atol=0)
+    trainer.fit()
+    assert "det_block. start fresh" in (tmp_path / "run" / "events.csv").read_text()
+    other = config(tiny, "lafe", "distill", steps=1, teacher=teacher, **CELL_LOSS,
+                   **{"train.init": str(ckpt), "model.config.desc_se": True})
+    with pytest.raises(ValueError, match="does not fit model.config"):
+        Trainer(other, tmp_path / "run2")

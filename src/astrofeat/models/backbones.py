@@ -172,7 +172,7 @@ class Stride4Stem(nn.Sequential):
     def __init__(self, in_channels: int, hidden: int, out_channels: int) -> None:
         super().__init__(
             nn.Conv2d(in_channels, hidden, 6, 4, 2, bias=False), nn.BatchNorm2d(hidden), make_activation("hardswish"),
-            nn.Conv2d(hidden, out_channels, 1, bias=False), nn.BatchNorm2d(out_channels),
+            nn.Conv2d(hidden, out_channels, 3, 1, 1, bias=False), nn.BatchNorm2d(out_channels),
         )
 
 

@@ -22,6 +22,8 @@ from astrofeat.models.backbones import BACKBONES, build_truncated
 from astrofeat.models.base import DenseFeatureNet
 from astrofeat.models.blocks import ACTIVATIONS, GIRB, GIRBConfig, make_divisible, softplus_score
 
+DET_HEADS = ("conv", "girb")
+
 
 @dataclass
 class LafeConfig:
@@ -30,8 +32,11 @@ class LafeConfig:
     ``desc_kernel`` and activation ``desc_activation`` (Fig. 4: hard-swish or ReLU6). ``stem``:
     ``"backbone"`` (the paper's: the backbone's own stem and blocks) or ``"s4"`` (not in the paper: a
     6x6 stride-4 convolution of ``stem_channels`` channels and a 1x1 projection in place of everything
-    up to stride 4, :class:`~astrofeat.models.backbones.Stride4Stem`; ~1.8x faster at 512² with
-    ONNX Runtime on one core, docs/deployment.md)."""
+    up to stride 4, :class:`~astrofeat.models.backbones.Stride4Stem`). ``det_head``: ``"conv"`` (the
+    paper's single 1x1 conv) or ``"girb"`` (not in the paper: a residual GIRB of expansion
+    ``det_expansion``, 3x3, hard-swish, before that conv, so each cell's 64 scores see its neighbours;
+    its projection's BN scale starts at 0, so the block starts as the identity and a trained ``conv``
+    LAFE can start it, :meth:`LAFE.new_modules`)."""
 
     backbone: str = "mn3"
     desc_se: bool = False
@@ -42,6 +47,8 @@ class LafeConfig:
     desc_activation: str = "hardswish"
     stem: str = "backbone"
     stem_channels: int = 48
+    det_head: str = "conv"
+    det_expansion: int = 3
 
 
 def descriptor_girb(backbone: str, c_in: int, cfg: LafeConfig) -> GIRBConfig:
@@ -77,12 +84,23 @@ class LAFE(DenseFeatureNet):
         self.backbone = build_truncated(cfg.backbone, in_channels=1, stride=self.stride, stem=cfg.stem,
                                         stem_channels=cfg.stem_channels)
         c = self.backbone.out_channels
+        if cfg.det_head not in DET_HEADS:
+            raise ValueError(f"LAFE det_head {cfg.det_head!r} not in {DET_HEADS}")
+        self.det_block = nn.Identity()
+        if cfg.det_head == "girb":
+            self.det_block = GIRB(GIRBConfig(c, c * cfg.det_expansion, c, 3, 1, "hardswish", 0, "relu", "hardsigmoid"))
+            nn.init.zeros_(self.det_block.project[1].weight)  # residual branch off: the block starts as the identity
         self.detector = nn.Conv2d(c, self.cell * self.cell, 1)
         self.descriptor = nn.Sequential(GIRB(descriptor_girb(cfg.backbone, c, cfg)),
                                         nn.Conv2d(cfg.desc_channels, cfg.descriptor_dim, 1))
 
+    def new_modules(self) -> tuple[str, ...]:
+        """State-dict prefixes a ``train.init`` start may lack: modules of this config that start as the
+        identity (``det_block`` with ``det_head="girb"``), so a LAFE without them starts the same function."""
+        return ("det_block.",) if self.config.det_head == "girb" else ()
+
     def forward(self, x: torch.Tensor, raw: bool = False) -> dict[str, torch.Tensor]:
         self.check_input(x)
         f = self.backbone(x)
-        det_logits = F.pixel_shuffle(self.detector(f), self.cell)  # (B, 64, h, w) -> (B, 1, 8h, 8w)
+        det_logits = F.pixel_shuffle(self.detector(self.det_block(f)), self.cell)  # (B, 64, h, w) -> (B, 1, 8h, 8w)
         return self.output(self.descriptor(f), det_logits, softplus_score(det_logits), None, None, raw)

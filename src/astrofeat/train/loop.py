@@ -92,7 +92,7 @@ class Trainer:
             if start.arch_name != self.model.arch_name:
                 raise ValueError(f"train.init: {cfg.train.init} holds a {start.arch_name}, not a {self.model.arch_name}")
             try:
-                self.model.load_state_dict(start.state_dict())
+                self._load_start(start)
             except RuntimeError as e:
                 raise ValueError(f"train.init: {cfg.train.init} does not fit model.config ({str(e).splitlines()[0]}; "
                                  f"its config: {start.config})") from None
@@ -127,6 +127,17 @@ class Trainer:
             save_config(cfg, self.out / "config.yaml")
 
     # ------------------------------------------------------------------ setup
+
+    def _load_start(self, start) -> None:
+        """``train.init``'s weights; keys the start lacks are allowed only under the model's
+        ``new_modules()`` prefixes (modules that start as the identity), and are logged."""
+        new = tuple(getattr(self.model, "new_modules", lambda: ())())
+        missing, unexpected = self.model.load_state_dict(start.state_dict(), strict=False)
+        bad = [k for k in missing if not k.startswith(new)] if new else list(missing)
+        if bad or unexpected:
+            raise RuntimeError(f"Error(s) in loading state_dict: missing {bad[:4]}, unexpected {unexpected[:4]}")
+        if missing:
+            self.init_note = f"train.init: {len(missing)} tensors of {', '.join(new)} start fresh (identity)"
 
     def _init_distributed(self) -> None:
         import torch.distributed as dist
@@ -425,6 +436,8 @@ class Trainer:
         logs = {name: CsvLog(self.out / f"{name}.csv", cut) for name in ("train", "val", "events")}
         if first and self._resumed:
             logs["events"].write({"step": self.step, "event": "resumed", "loss": "", "grad_norm": ""})
+        if first and not self._resumed and getattr(self, "init_note", ""):
+            logs["events"].write({"step": 0, "event": self.init_note, "loss": "", "grad_norm": ""})
         logs["tb"] = summary_writer(self.out / "tb")
         return logs
 
