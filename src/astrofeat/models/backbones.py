@@ -159,12 +159,14 @@ STEMS = ("backbone", "s4")
 
 class Stride4Stem(nn.Sequential):
     """A stride-4 stem in one step: 6x6 convolution, stride 4 (BN, hard-swish) to ``hidden`` channels,
-    then a 1x1 convolution (BN, linear, as a GIRB's projection) to ``out_channels``.
+    then a 3x3 convolution (BN, linear, as a GIRB's projection) to ``out_channels``: 14 px of
+    receptive field (the replaced MobileNetV3 layers: 19); with a 1x1 projection the stem fitted the old
+    stride-4 features to a relative error of 0.66 instead of 0.50 (``astrofeat stem-transfer``, 1500 steps).
     (B, C_in, H, W) -> (B, out_channels, H/4, W/4).
 
     It stands in for a backbone's stem and every block up to stride 4 (MobileNetV3-Large: the stem
     and three GIRBs, whose 16- and 64-channel maps at H/2 are ~40 % of LAFE's time at 512² on a CPU
-    although they hold a tenth of its weights): no tensor is ever larger than the input image, and the
+    although they hold 4 % of its weights): no tensor is ever larger than the input image, and the
     4x4 pixel blocks are read once. Padding 2 centres output ``i`` at input pixel ``4 i + 0.5``, next to
     the backbone stem's ``4 i``, so the stride-8 blocks after it see the geometry they were trained on.
     """

@@ -31,7 +31,7 @@ class LafeConfig:
     the descriptor-head GIRB has ``desc_channels`` outputs, expansion ``desc_expansion``, kernel
     ``desc_kernel`` and activation ``desc_activation`` (Fig. 4: hard-swish or ReLU6). ``stem``:
     ``"backbone"`` (the paper's: the backbone's own stem and blocks) or ``"s4"`` (not in the paper: a
-    6x6 stride-4 convolution of ``stem_channels`` channels and a 1x1 projection in place of everything
+    6x6 stride-4 convolution of ``stem_channels`` channels and a 3x3 projection in place of everything
     up to stride 4, :class:`~astrofeat.models.backbones.Stride4Stem`). ``det_head``: ``"conv"`` (the
     paper's single 1x1 conv) or ``"girb"`` (not in the paper: a residual GIRB of expansion
     ``det_expansion``, 3x3, hard-swish, before that conv, so each cell's 64 scores see its neighbours;
