@@ -166,7 +166,7 @@ class Stride4Stem(nn.Sequential):
 
     It stands in for a backbone's stem and every block up to stride 4 (MobileNetV3-Large: the stem
     and three GIRBs, whose 16- and 64-channel maps at H/2 are ~40 % of LAFE's time at 512² on a CPU
-    although they hold 4 % of its weights): no tensor is ever larger than the input image, and the
+    although they hold 5 % of its weights): no tensor is ever larger than the input image, and the
     4x4 pixel blocks are read once. Padding 2 centres output ``i`` at input pixel ``4 i + 0.5``, next to
     the backbone stem's ``4 i``, so the stride-8 blocks after it see the geometry they were trained on.
     """
