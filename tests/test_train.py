@@ -557,6 +557,11 @@ def test_stem_transfer_keeps_the_rest_and_learns_the_old_stride4_features(tiny, 
     trainer = Trainer(run_cfg, tmp_path / "run")
     trainer.fit()
     assert trainer.step == 2
+    # distillation keeps the validation M-Score's peak beside best/ (the loss's), and says which step
+    peak = json.loads((tmp_path / "run" / "best_mscore" / "model.json").read_text())
+    rows = list(csv.DictReader(open(tmp_path / "run" / "val.csv")))
+    assert peak["steps"] == int(max(rows, key=lambda r: float(r["m_score"]))["step"])
+    assert trainer.best_mscore["value"] == max(float(r["m_score"]) for r in rows)
 
 
 def test_a_det_block_starts_as_the_identity_from_a_lafe_without_one(tiny, teacher, tmp_path):

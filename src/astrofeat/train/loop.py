@@ -6,6 +6,7 @@ Run directory (``--out``)::
     last/ model.safetensors, model.json        latest weights (astrofeat.load(".../last"))
           trainer_state.safetensors (+ .json)  everything --resume needs, one atomic file
     best/ model.safetensors, model.json        weights with the best validation metric so far
+    best_mscore/                               distillation only: the best validation M-Score so far
     train.csv, val.csv, events.csv             logs (events: skipped non-finite steps, resumes)
     tb/                                        TensorBoard scalars
 
@@ -75,6 +76,7 @@ class Trainer:
         self.step = 0
         self.skipped = 0
         self.best: dict = {}
+        self.best_mscore: dict = {}  # distillation: best/ follows the loss (sec. V-A), best_mscore/ the M-Score
         self.wall_time = 0.0
         self.datasets_used: list[str] = []
 
@@ -227,8 +229,9 @@ class Trainer:
     # ------------------------------------------------------------------ state
 
     def _state_doc(self) -> dict:
-        return {"step": self.step, "skipped": self.skipped, "best": self.best, "wall_time_s": self.wall_time,
-                "world_size": self.world_size, "config": to_dict(self.cfg), "teacher_sha256": self.teacher_sha256}
+        return {"step": self.step, "skipped": self.skipped, "best": self.best, "best_mscore": self.best_mscore,
+                "wall_time_s": self.wall_time, "world_size": self.world_size, "config": to_dict(self.cfg),
+                "teacher_sha256": self.teacher_sha256}
 
     def save(self) -> None:
         """Write ``last/`` (weights, meta, trainer state) atomically; rank 0 only."""
@@ -261,6 +264,7 @@ class Trainer:
         self.optimizer.load_state_dict(tensors["optimizer"])  # moves moments to the parameters' device
         self.step, self.skipped = int(doc["step"]), int(doc["skipped"])
         self.best, self.wall_time = doc.get("best") or {}, float(doc.get("wall_time_s", 0.0))
+        self.best_mscore = doc.get("best_mscore") or {}
         if self.step > self.cfg.train.steps:
             raise ValueError(f"{path}: already at step {self.step}, beyond train.steps={self.cfg.train.steps}")
 
@@ -364,6 +368,11 @@ class Trainer:
         if not self.best or value > self.best.get("value", -math.inf):
             self.best = {"metric": key, "value": value, "step": self.step, "metrics": metrics}
             save_checkpoint(self.model, self.out / "best", self._meta(metrics))
+        m = metrics.get("m_score", -math.inf)
+        if key != "m_score" and math.isfinite(m) and m > self.best_mscore.get("value", -math.inf):
+            # the loss keeps falling after the M-Score levels off (docs/training.md): keep that peak too
+            self.best_mscore = {"metric": "m_score", "value": m, "step": self.step, "metrics": metrics}
+            save_checkpoint(self.model, self.out / "best_mscore", self._meta(metrics))
         if self.on_validation is not None:
             self.on_validation(self.step, metrics)
 
