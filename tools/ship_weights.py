@@ -32,7 +32,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="run directory of `astrofeat train --out`")
     ap.add_argument("name", help="shipped name, e.g. lafe")
-    ap.add_argument("--checkpoint", default="best", choices=["best", "last"])
+    ap.add_argument("--checkpoint", default="best", choices=["best", "best_mscore", "last"])
     ap.add_argument("--eval-md", type=Path, help="markdown of the held-out evaluation for the card")
     ap.add_argument("--notes", default="", help="free text for the card's Notes section")
     ap.add_argument("--hardware-note", default="1 torch thread", help="appended to the recorded hardware")
