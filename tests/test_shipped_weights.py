@@ -43,3 +43,16 @@ def test_shipped_checkpoint_card_and_features(name):
     feats = astrofeat.extractor(name, pyramid=False).extract(image)
     assert len(feats.keypoints) > 0 and feats.descriptors.shape[1] == model.descriptor_dim
     assert np.allclose(np.linalg.norm(feats.descriptors, axis=1), 1.0, atol=1e-3)
+
+
+def test_info_describes_the_shipped_network_not_the_registry_default() -> None:
+    """`astrofeat info --model lafe` prints the shipped weights' config and size (session 9's lafe has
+    the stride-4 stem, which the registry's default lafe has not)."""
+    from astrofeat.models.commands import model_lines
+    from astrofeat.models.profile import count_parameters
+    from astrofeat.models.registry import load
+
+    lines = model_lines("lafe")
+    shipped = load("lafe")
+    assert f"'stem': '{shipped.config.stem}'" in lines[1] and "of the shipped weights" in lines[1]
+    assert lines[2] == f"parameters: {count_parameters(shipped):,}"

@@ -50,20 +50,24 @@ def model_lines(name: str, size: int = 512) -> list[str]:
     from dataclasses import asdict
 
     from astrofeat.models.profile import count_macs, count_parameters
-    from astrofeat.models.registry import META_FILE, architecture, build, shipped_path
+    from astrofeat.models.registry import META_FILE, architecture, build, read_checkpoint_meta, shipped_path
 
     arch = architecture(name)
-    model = build(name)
     shipped = shipped_path(name)
+    has_weights = (shipped / META_FILE).is_file()
+    # the shipped network's own config where there is one (it may differ from the registry's defaults,
+    # e.g. lafe's stride-4 stem); the weights themselves are not read
+    config = read_checkpoint_meta(shipped)["config"] if has_weights else None
+    model = build(name, config)
     return [f"{name}: {arch.summary}",
-            f"config: {asdict(model.config)}",
+            f"config{' (of the shipped weights)' if has_weights else ''}: {asdict(model.config)}",
             f"parameters: {count_parameters(model):,}",
             f"MACs at {size}x{size}: {count_macs(model, size, size) / 1e9:.2f} G",
             f"output strides: des {model.stride} (D = {model.descriptor_dim}), det 1, qlt 1",
             f"input: (B, 1, H, W), H and W multiples of {model.size_multiple}, at least {model.min_size}"
             + (f" (internally padded to multiples of {model.native_multiple})"
                if model.native_multiple > model.size_multiple else ""),
-            f"shipped weights: {shipped if (shipped / META_FILE).is_file() else 'none yet'}"]
+            f"shipped weights: {shipped if has_weights else 'none yet'}"]
 
 
 def peer_lines(name: str) -> list[str]:
