@@ -76,6 +76,7 @@ class Trainer:
         self.step = 0
         self.skipped = 0
         self.best: dict = {}
+        self.init_note = ""  # what train.init left fresh, for events.csv
         self.best_mscore: dict = {}  # distillation: best/ follows the loss (sec. V-A), best_mscore/ the M-Score
         self.wall_time = 0.0
         self.datasets_used: list[str] = []
@@ -135,7 +136,7 @@ class Trainer:
         ``new_modules()`` prefixes (modules that start as the identity), and are logged."""
         new = tuple(getattr(self.model, "new_modules", lambda: ())())
         missing, unexpected = self.model.load_state_dict(start.state_dict(), strict=False)
-        bad = [k for k in missing if not k.startswith(new)] if new else list(missing)
+        bad = [k for k in missing if not k.startswith(new)]  # startswith(()) is False: no prefix allowed
         if bad or unexpected:
             raise RuntimeError(f"Error(s) in loading state_dict: missing {bad[:4]}, unexpected {unexpected[:4]}")
         if missing:
@@ -445,7 +446,7 @@ class Trainer:
         logs = {name: CsvLog(self.out / f"{name}.csv", cut) for name in ("train", "val", "events")}
         if first and self._resumed:
             logs["events"].write({"step": self.step, "event": "resumed", "loss": "", "grad_norm": ""})
-        if first and not self._resumed and getattr(self, "init_note", ""):
+        if first and not self._resumed and self.init_note:
             logs["events"].write({"step": 0, "event": self.init_note, "loss": "", "grad_norm": ""})
         logs["tb"] = summary_writer(self.out / "tb")
         return logs

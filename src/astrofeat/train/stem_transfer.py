@@ -55,19 +55,22 @@ def stem_transfer_model(source, stem_channels: int = 48) -> tuple[nn.Module, nn.
     return new, old
 
 
+def _errors(out: torch.Tensor, target: torch.Tensor) -> tuple[float, float]:
+    """``(mean squared error, ||out - target|| / ||target||)``."""
+    diff = out - target
+    return float(torch.mean(diff ** 2)), float(torch.linalg.vector_norm(diff) / torch.linalg.vector_norm(target).clamp_min(1e-12))
+
+
 def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, lr: float = 3e-3,
                   stem_channels: int = 48, seed: int = 0, progress: bool = True, log: list | None = None) -> nn.Module:
     """Train the new stem of :func:`stem_transfer_model` on the bank's crops (Adam, cosine decay to
     0.01 lr; the other weights frozen and left bit-identical). Returns the new network in eval mode;
     ``log`` (if given) receives ``(step, loss, relative error)`` every 50 steps, the relative error
     being ``||new - old|| / ||old||`` on that batch."""
-    from astrofeat.train.teacher_bank import read_manifest
+    from astrofeat.train.teacher_bank import open_bank
 
     new, old = stem_transfer_model(source, stem_channels)
-    doc = read_manifest(bank)
-    if int(doc.get("done", 0)) < int(doc["size"]):
-        raise ValueError(f"{Path(bank) / 'bank.json'}: {doc.get('done', 0)} of {doc['size']} entries built")
-    images = np.load(Path(bank) / "image.npy", mmap_mode="r", allow_pickle=False)
+    images = open_bank(bank)[1]["image"]
     stem = new.backbone[0]
     for p in new.parameters():
         p.requires_grad_(False)
@@ -79,14 +82,13 @@ def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, 
     stem.train()
     with torch.no_grad():  # data-dependent start: the projection's BN gives each channel the target's mean and spread
         idx = np.sort(rng.choice(len(images), size=min(64, len(images)), replace=False))
-        target = old(torch.from_numpy(np.asarray(images[idx], np.float32)))
+        x = torch.from_numpy(np.asarray(images[idx], np.float32))
+        target = old(x)
         norm = stem[-1]
         norm.weight.copy_(target.std(dim=(0, 2, 3)).clamp_min(1e-3))
         norm.bias.copy_(target.mean(dim=(0, 2, 3)))
         if log is not None:
-            out = stem(torch.from_numpy(np.asarray(images[idx], np.float32)))
-            log.append((0, float(torch.mean((out - target) ** 2)),
-                        float(torch.linalg.vector_norm(out - target) / torch.linalg.vector_norm(target).clamp_min(1e-12))))
+            log.append((0, *_errors(stem(x), target)))
     bar = None
     if progress:
         from tqdm import tqdm
@@ -106,8 +108,7 @@ def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, 
         opt.step()
         sched.step()
         if log is not None and (step % 50 == 0 or step == steps):
-            rel = float(torch.linalg.vector_norm(out.detach() - target) / torch.linalg.vector_norm(target).clamp_min(1e-12))
-            log.append((step, float(loss.detach()), rel))
+            log.append((step, *_errors(out.detach(), target)))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{float(loss):.4g}")

@@ -167,6 +167,28 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
     return {**doc, "done": done}
 
 
+def open_bank(root: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """``(manifest, arrays)`` of a complete bank, the arrays memory-mapped read-only; ValueError naming
+    the file if the bank is unfinished or an array is unreadable or of another dtype or shape."""
+    root = Path(root)
+    manifest = read_manifest(root)
+    size, done = int(manifest["size"]), int(manifest.get("done", 0))
+    if done < size:
+        raise ValueError(f"{root / 'bank.json'}: {done} of {size} entries built; run "
+                         f"`astrofeat distill-bank` again with the same settings to finish it")
+    arrays = {}
+    for k, (dt, shape) in _arrays(size, int(manifest["crop"]), int(manifest["descriptor_dim"])).items():
+        path = root / f"{k}.npy"
+        try:
+            a = np.load(path, mmap_mode="r", allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{path}: unreadable bank array ({e})") from None
+        if a.dtype != dt or a.shape != shape:
+            raise ValueError(f"{path}: {a.dtype} {a.shape}, expected {np.dtype(dt)} {shape}")
+        arrays[k] = a
+    return manifest, arrays
+
+
 class TeacherBankSet(Dataset):
     """Training samples from a complete teacher bank: ``set[m]`` for any sample number ``m >= 0`` returns
     ``dict(teacher (1, c, c), student (1, c, c) float32, cell_max (1, h, w) float32, cell_index (1, h, w)
@@ -177,25 +199,10 @@ class TeacherBankSet(Dataset):
         from astrofeat.data.torch_datasets import _Stream
 
         self.root = Path(root)
-        self.manifest = read_manifest(self.root)
-        size, done = int(self.manifest["size"]), int(self.manifest.get("done", 0))
-        if done < size:
-            raise ValueError(f"{self.root / 'bank.json'}: {done} of {size} entries built; run "
-                             f"`astrofeat distill-bank` again with the same settings to finish it")
-        shapes = _arrays(size, int(self.manifest["crop"]), int(self.manifest["descriptor_dim"]))
-        self.arrays = {}
-        for k, (dt, shape) in shapes.items():
-            path = self.root / f"{k}.npy"
-            try:
-                a = np.load(path, mmap_mode="r", allow_pickle=False)
-            except (OSError, ValueError) as e:
-                raise ValueError(f"{path}: unreadable bank array ({e})") from None
-            if a.dtype != dt or a.shape != shape:
-                raise ValueError(f"{path}: {a.dtype} {a.shape}, expected {np.dtype(dt)} {shape}")
-            self.arrays[k] = a
+        self.manifest, self.arrays = open_bank(self.root)
         self.cfg = augment.check()
         self.seed = int(seed)
-        self._stream = _Stream(size, self.seed)
+        self._stream = _Stream(int(self.manifest["size"]), self.seed)
 
     def __len__(self) -> int:
         return int(self.manifest["size"])
