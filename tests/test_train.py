@@ -330,6 +330,26 @@ def test_resume_refuses_a_teacher_whose_weights_changed(tiny, teacher, tmp_path)
     assert resumed.step == 5
 
 
+def test_resume_accepts_a_setting_added_since_at_its_default(tiny, tmp_path):
+    """A run saved before a setting existed (session 6's HAFE-DISK run had no distill.bank) resumes when the
+    setting holds its default, and is refused when it does not."""
+    from astrofeat.config import to_dict
+    from astrofeat.train.state import check_resumable
+
+    cfg = config(tiny, "hafe-r2d2", "r2d2", steps=2, narrow=True)
+    saved = json.loads(json.dumps(to_dict(cfg), default=str))
+    del saved["distill"]["bank"]
+    doc = {"config": saved, "world_size": 1}
+    check_resumable(doc, tmp_path / "state", cfg, None, 1)
+    changed = config(tiny, "hafe-r2d2", "r2d2", steps=2, narrow=True, **{"distill.bank": str(tmp_path)})
+    with pytest.raises(ValueError, match="distill.bank"):
+        check_resumable(doc, tmp_path / "state", changed, None, 1)
+    del saved["train"]["lr"]  # a key the run had but the saved file lost is not a new setting at a default
+    cfg_lr = config(tiny, "hafe-r2d2", "r2d2", steps=2, narrow=True, **{"train.lr": 0.5})
+    with pytest.raises(ValueError, match="train.lr"):
+        check_resumable(doc, tmp_path / "state", cfg_lr, None, 1)
+
+
 def test_cli_train_and_resume(tiny, tmp_path):
     from typer.testing import CliRunner
 

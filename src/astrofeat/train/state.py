@@ -97,12 +97,43 @@ def load_trainer_state(directory: str | Path) -> tuple[dict, dict]:
     return header["doc"], _unflatten(header["skeleton"], flat)
 
 
+def _added_at_default(saved: dict, cfg, key: str) -> bool:
+    """True when ``key`` (dotted) is absent from the saved config and ``cfg`` holds its dataclass default:
+    a setting added to the program after the run was saved, which the run therefore ran with."""
+    import dataclasses
+
+    parts = key.split(".")
+    node = saved
+    for part in parts[:-1]:
+        node = node.get(part) if isinstance(node, dict) else None
+        if node is None:
+            return False
+    if not isinstance(node, dict) or parts[-1] in node:
+        return False
+    parent = cfg
+    for part in parts[:-1]:
+        parent = getattr(parent, part, None)
+    if parent is None or not dataclasses.is_dataclass(parent):
+        return False
+    field = next((f for f in dataclasses.fields(parent) if f.name == parts[-1]), None)
+    if field is None:
+        return False
+    if field.default is not dataclasses.MISSING:
+        default = field.default
+    elif field.default_factory is not dataclasses.MISSING:
+        default = field.default_factory()
+    else:
+        return False
+    return getattr(parent, parts[-1]) == default
+
+
 def check_resumable(doc: dict, path: Path, cfg, teacher_sha256: str | None, world_size: int) -> None:
     """Raise ``ValueError`` naming ``path`` unless the saved state ``doc`` may be resumed with config
     ``cfg`` (equal up to :data:`RESUMABLE_CHANGES`), the same teacher weights and the same world size."""
     now = json.loads(json.dumps(to_dict(cfg), default=str))  # as saved: tuples become lists
     diffs = [k for k in config_differences(doc["config"], now)
-             if not any(k == p or (p.endswith(".") and k.startswith(p)) for p in RESUMABLE_CHANGES)]
+             if not any(k == p or (p.endswith(".") and k.startswith(p)) for p in RESUMABLE_CHANGES)
+             and not _added_at_default(doc["config"], cfg, k)]
     if diffs:
         raise ValueError(f"{path}: the run was made with a different config ({', '.join(diffs)}); "
                          f"resume with the same config (or start a new --out)")
