@@ -534,6 +534,48 @@ def test_cell_targets_follow_the_teachers_cell_maxima():
         DistillLossConfig(detection_target="cells")
 
 
+def test_logodds_presence_and_odds_location_rank_cells_as_the_teacher():
+    """location='odds' puts each cell's maximum at the teacher's peak; presence='logodds' gets nearer the teacher's
+    odds than BCE among cells BCE calls alike (0.925 vs 0.985, odds 12 vs 66: inside or outside the top N)."""
+    from astrofeat.losses import DistillLossConfig
+    from astrofeat.losses.distill import LOGODDS_MAX, cell_peaks, gather_at_peaks, log_odds
+
+    teacher = _teacher(1, 16, 16, 32, 42)
+    target = torch.zeros(1, 1, 16, 32)
+    peaks = {(3, 5): 0.925, (2, 9): 0.985, (12, 20): 0.6, (10, 30): 0.99}  # one per 8x8 cell
+    for (r, c), v in peaks.items():
+        target[0, 0, r, c] = v
+    teacher["det"], teacher["qlt"] = target, torch.ones_like(target)
+    t_max, t_idx = cell_peaks(target, 8)
+    des = gather_at_peaks(teacher["des"], t_idx, 8).clone()
+    errors = {}
+    for presence in ("bce", "logodds"):
+        loss = DistillLoss(DistillLossConfig(detection_target="cell", descriptor_target="peak",
+                                             presence=presence, location="odds"))
+        x = torch.zeros(1, 1, 16, 32, requires_grad=True)
+        opt = torch.optim.Adam([x], lr=0.1)
+        for _ in range(400):
+            opt.zero_grad()
+            loss(dict(des=des, det=1.0 - 1.0 / (1.0 + F.softplus(x))), teacher)[0].backward()  # eq. (1)
+            opt.step()
+        got = (1.0 - 1.0 / (1.0 + F.softplus(x))).detach()
+        s_max, s_idx = cell_peaks(got, 8)
+        assert torch.equal(s_idx[t_max >= 0.5], t_idx[t_max >= 0.5])  # the peak where the teacher's is
+        held = t_max >= 0.5
+        assert torch.equal(torch.argsort(s_max[held], descending=True), torch.argsort(t_max[held], descending=True))
+        assert s_max[held].min() > s_max[~held].max()
+        errors[presence] = (log_odds(s_max[held]) - log_odds(t_max[held]).clamp(max=LOGODDS_MAX)).abs().max()
+    assert errors["logodds"] < errors["bce"]  # the log-odds regression gets nearer the teacher's odds
+    assert gradcheck(lambda dt: DistillLoss(DistillLossConfig(detection_target="cell", presence="logodds",
+                                                              location="odds")).double()(
+        dict(des=des.double(), det=dt), {k: v.double() for k, v in teacher.items()})[0],
+        (torch.rand(1, 1, 16, 32, dtype=torch.float64) * 0.8 + 0.1).requires_grad_(), fast_mode=True)
+    with pytest.raises(ValueError, match="presence"):
+        DistillLossConfig(presence="logodds")  # the pixel target has no cells
+    with pytest.raises(ValueError, match="location"):
+        DistillLossConfig(detection_target="cell", location="peak")
+
+
 def test_bilinear_peak_sampling_reads_the_student_map_as_extraction_does():
     import numpy as np
 

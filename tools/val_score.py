@@ -12,6 +12,12 @@ step-0 answer.
 a distilled student lags its teacher in detection or in description:
 
     python tools/val_score.py configs/lafe_ft_nce.yaml --swap runs/lafe_ft_nce/best checkpoints/hafe_disk_ft_s200
+
+``--cells`` (with ``--swap``) splits detection further, per 8x8 cell of the student: every cell keeps one
+candidate, scored by one model's cell maximum and placed at the other model's cell maximum, all with the
+student's descriptors — whether the student loses in *which* cells it picks or *where* in them:
+
+    python tools/val_score.py configs/lafe_ft_nce.yaml --swap lafe checkpoints/hafe_disk_ft_s200 --cells
 """
 from __future__ import annotations
 
@@ -47,12 +53,54 @@ class Mixture(torch.nn.Module):
         return {"des": F.normalize(des, dim=1), "det": k["det"], "qlt": k["qlt"]}
 
 
+class Memo(torch.nn.Module):
+    """A model whose outputs are remembered per input (the mixtures below run the teacher once per batch)."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        super().__init__()
+        self.model, self.cache = model, {}
+        self.stride = getattr(model, "stride", 1)
+        self.size_multiple = getattr(model, "size_multiple", self.stride)
+
+    def forward(self, x: torch.Tensor) -> dict:
+        key = (tuple(x.shape), float(x.double().sum()), float((x.double() ** 2).sum()))
+        if key not in self.cache:
+            self.cache[key] = self.model(x)
+        return self.cache[key]
+
+
+class CellMixture(torch.nn.Module):
+    """One candidate per ``cell x cell`` cell: the cell maximum of ``score``'s det * qlt, placed at ``place``'s
+    cell maximum; descriptors of ``descriptors`` (upsampled as :class:`Mixture`)."""
+
+    stride = 1
+
+    def __init__(self, score, place, descriptors, cell: int = 8) -> None:
+        super().__init__()
+        self.score, self.place, self.descriptors, self.cell = score, place, descriptors, cell
+        self.size_multiple = max(int(getattr(m, "size_multiple", getattr(m, "stride", 1)))
+                                 for m in (score, place, descriptors))
+
+    def forward(self, x: torch.Tensor) -> dict:
+        s, p = self.score(x), self.place(x)
+        a = F.pixel_unshuffle((s["det"] * s["qlt"]).float(), self.cell)
+        b = F.pixel_unshuffle((p["det"] * p["qlt"]).float(), self.cell)
+        det = torch.zeros_like(a).scatter_(1, b.argmax(1, keepdim=True), a.amax(1, keepdim=True))
+        det = F.pixel_shuffle(det, self.cell)
+        des = self.descriptors(x)["des"].float()
+        if des.shape[-2:] != x.shape[-2:]:
+            des = F.interpolate(des, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return {"des": F.normalize(des, dim=1), "det": det, "qlt": torch.ones_like(det)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config", help="training config (its data.* settings pick the validation pairs)")
     ap.add_argument("models", nargs="*", help="peer or shipped names, or checkpoint folders")
     ap.add_argument("--swap", nargs=2, metavar=("STUDENT", "TEACHER"),
                     help="score both, and keypoints of each with the other's descriptors")
+    ap.add_argument("--cells", action="store_true",
+                    help="with --swap: cell choice of one model and position in the cell of the other")
     ap.add_argument("--override", action="append", default=[], help="config override, e.g. data.val_max=8")
     args = ap.parse_args()
 
@@ -66,6 +114,11 @@ def main() -> None:
         runs += [(s_name, student), (t_name, teacher),
                  (f"keypoints {s_name} + descriptors {t_name}", Mixture(student, teacher)),
                  (f"keypoints {t_name} + descriptors {s_name}", Mixture(teacher, student))]
+        if args.cells:
+            student, teacher = Memo(student), Memo(teacher)
+            runs = [(f"cells {a} + places {b} + descriptors {s_name}", CellMixture(x, y, student))
+                    for (a, x), (b, y) in (((s_name, student), (s_name, student)), ((t_name, teacher), (t_name, teacher)),
+                                           ((s_name, student), (t_name, teacher)), ((t_name, teacher), (s_name, student)))]
     if not runs:
         ap.error("name at least one model, or --swap STUDENT TEACHER")
     for spec, model in runs:

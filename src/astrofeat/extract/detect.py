@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -50,6 +51,18 @@ class Level:
 
 
 _KERNEL3 = np.ones((3, 3), np.uint8)  # 3x3 neighbourhood of the NMS
+_NMS_BUFFERS = threading.local()  # per thread: the NMS's work maps of the last map size
+
+
+def _nms_buffers(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Work maps of :func:`nms_candidates` (smoothed f64, tie term f32, dilated f64, peaks u8), kept between
+    calls: fresh 2 MB maps at 512^2 cost page faults on every image (~1 ms of the ~2.5 ms the filters take)."""
+    held = getattr(_NMS_BUFFERS, "maps", None)
+    if held is None or held[0].shape != shape:
+        held = (np.empty(shape, np.float64), np.empty(shape, np.float32), np.empty(shape, np.float64),
+                np.empty(shape, np.uint8))
+        _NMS_BUFFERS.maps = held
+    return held
 
 
 def _round_to(v: float, multiple: int) -> int:
@@ -133,9 +146,11 @@ def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, bor
     # filter sums before it divides, so a saturated flat region (det = 1) stays exactly flat. Ties of the
     # smoothed map (a single-pixel peak smooths into a 3x3 plateau) go to the larger raw detection (the
     # 1e-7 det term)
-    smooth = cv2.boxFilter(region, cv2.CV_64F, (3, 3), borderType=cv2.BORDER_REPLICATE)  # sums in float64
-    np.add(smooth, region * np.float32(1e-7), out=smooth)
-    peaks = cv2.compare(smooth, cv2.dilate(smooth, _KERNEL3, borderType=cv2.BORDER_REPLICATE), cv2.CMP_EQ)
+    smooth, tie, dilated, peaks = _nms_buffers(region.shape)
+    cv2.boxFilter(region, cv2.CV_64F, (3, 3), dst=smooth, borderType=cv2.BORDER_REPLICATE)  # sums in float64
+    np.add(smooth, np.multiply(region, np.float32(1e-7), out=tie), out=smooth)
+    cv2.dilate(smooth, _KERNEL3, dst=dilated, borderType=cv2.BORDER_REPLICATE)
+    cv2.compare(smooth, dilated, cv2.CMP_EQ, dst=peaks)
     found = cv2.findNonZero(peaks[b - o:h - b - o, b - o:w - b - o])  # x, y in raster order
     if found is None:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)

@@ -8,10 +8,11 @@ exported graph by its pattern and returns
 
 - the **detection graph**: the same graph up to ``det``, ``qlt`` and the head's input feature map
   (an exact sub-graph, so ``det`` and ``qlt`` are computed by the same nodes);
-- the **cell graph** (:class:`DescriptorHead`): the head's operations on a list of cells, as matrix
-  products: expand on the cells the depthwise kernels reach, the depthwise filter as one gather and
-  multiply per tap (zero outside the map, as the dense graph's zero padding), project, the final conv
-  and the same normalisation ``x / max(||x||, eps)``.
+- the **cell graph**: the head's operations on a list of cells, as matrix products: expand on the cells
+  the depthwise kernels reach, the depthwise filter as one gather and multiply per tap (zero outside the
+  map, as the dense graph's zero padding), project and the final conv (one product: both are linear), the
+  same normalisation ``x / max(||x||, eps)``; then the bilinear blend of each keypoint's four cells and its
+  normalisation (:func:`~astrofeat.extract.detect.sample_descriptors`' arithmetic in float32).
 
 The descriptors equal the dense map's at those cells to float32 rounding (different summation
 order). A graph whose head does not match the pattern (squeeze-excitation in the head, a residual,
@@ -33,7 +34,7 @@ class HeadGraphs:
     """The two graphs (serialised ONNX models) and the facts the extractor needs."""
 
     detection: bytes  # image -> det, qlt, feat
-    cells: bytes  # feat_cells (U, C), taps (k*k, K) -> desc (K, D)
+    cells: bytes  # feat_cells (U, C), taps (k*k, K), corners (4, n), weights (4, n, 1) -> desc (n, D)
     feature: str  # name of the head's input in the detection graph
     kernel: int  # depthwise kernel side k (odd)
 
@@ -157,7 +158,12 @@ def _detection_graph(model, feature: str) -> bytes:
 
 def _cell_graph(expand, act1, dw, act2, project, final, eps: float) -> bytes:
     """feat_cells (U, C) float32, taps (k*k, K) int64 row indices into the U expanded cells (U = the zero
-    row outside the map) -> desc (K, D), L2-normalised."""
+    row outside the map), corners (4, n) int64 rows of the K cells, weights (4, n, 1) float32 -> desc (n, D):
+    the head on the K cells (each L2-normalised, as the dense map), blended at the n points, normalised.
+
+    The projection and the final 1x1 conv are two linear maps in a row (no activation between them), so
+    they run as one product ``x (W_p W_f) + (b_p W_f + b_f)`` (composed in float64): ~11 % fewer
+    multiplications than the dense graph, equal to float32 rounding."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -167,12 +173,15 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float) -> bytes:
     _, wf, bf = final
     e, c = we.shape[:2]
     k = wd.shape[-1]
+    w_pf = wp[:, :, 0, 0].T.astype(np.float64) @ wf[:, :, 0, 0].T.astype(np.float64)
+    b_pf = bp.astype(np.float64) @ wf[:, :, 0, 0].T.astype(np.float64) + bf
     inits = [numpy_helper.from_array(np.ascontiguousarray(a, np.float32), n) for a, n in
-             ((we[:, :, 0, 0].T, "we"), (be, "be"), (bd, "bd"), (wp[:, :, 0, 0].T, "wp"), (bp, "bp"),
-              (wf[:, :, 0, 0].T, "wf"), (bf, "bf"), (np.zeros((1, e)), "zero_row"), (np.array(eps), "eps"))]
-    inits.append(numpy_helper.from_array(np.array([1], np.int64), "axis1"))
-    nodes = [helper.make_node("MatMul", ["feat_cells", "we"], ["e_mm"]),
-             helper.make_node("Add", ["e_mm", "be"], ["e_lin"])]
+             ((we[:, :, 0, 0].T, "we"), (be, "be"), (bd, "bd"), (w_pf, "wpf"), (b_pf, "bpf"),
+              (np.zeros((1, e)), "zero_row"), (np.array(eps), "eps"), (np.array(1e-12), "eps_blend"))]
+    inits += [numpy_helper.from_array(np.array([1], np.int64), "axis1"),
+              numpy_helper.from_array(np.array([0], np.int64), "axis0"),
+              numpy_helper.from_array(np.array([2], np.int64), "axis2")]
+    nodes = [helper.make_node("Gemm", ["feat_cells", "we", "be"], ["e_lin"])]
     nodes += _copy_activation(act1, "e_lin", "e_act", "a1", inits)
     nodes.append(helper.make_node("Concat", ["e_act", "zero_row"], ["e_pad"], axis=0))
     acc = None
@@ -187,16 +196,24 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float) -> bytes:
         acc = f"m{j}" if acc is None else f"s{j}"
     nodes.append(helper.make_node("Add", [acc, "bd"], ["d_lin"]))
     nodes += _copy_activation(act2, "d_lin", "d_act", "a2", inits)
-    nodes += [helper.make_node("MatMul", ["d_act", "wp"], ["p_mm"]), helper.make_node("Add", ["p_mm", "bp"], ["p"]),
-              helper.make_node("MatMul", ["p", "wf"], ["q_mm"]), helper.make_node("Add", ["q_mm", "bf"], ["q"]),
+    nodes += [helper.make_node("Gemm", ["d_act", "wpf", "bpf"], ["q"]),
               helper.make_node("ReduceL2", ["q", "axis1"], ["q_norm"], keepdims=1),
               helper.make_node("Max", ["q_norm", "eps"], ["q_den"]),
-              helper.make_node("Div", ["q", "q_den"], ["desc"])]
+              helper.make_node("Div", ["q", "q_den"], ["cell_desc"]),  # (K, D) as the dense map's cells
+              # bilinear sampling (extract.detect.interpolate_corners): the four corners of each point, blended
+              helper.make_node("Gather", ["cell_desc", "corners"], ["corner_desc"], axis=0),  # (4, n, D)
+              helper.make_node("Mul", ["corner_desc", "weights"], ["weighted"]),
+              helper.make_node("ReduceSum", ["weighted", "axis0"], ["blend"], keepdims=0),  # (n, D)
+              helper.make_node("ReduceL2", ["blend", "axis1"], ["b_norm"], keepdims=1),
+              helper.make_node("Max", ["b_norm", "eps_blend"], ["b_den"]),
+              helper.make_node("Div", ["blend", "b_den"], ["desc"])]
     graph = helper.make_graph(
         nodes, "astrofeat_descriptor_cells",
         [helper.make_tensor_value_info("feat_cells", TensorProto.FLOAT, ["cells", c]),
-         helper.make_tensor_value_info("taps", TensorProto.INT64, [k * k, "keypoint_cells"])],
-        [helper.make_tensor_value_info("desc", TensorProto.FLOAT, ["keypoint_cells", wf.shape[0]])], inits)
+         helper.make_tensor_value_info("taps", TensorProto.INT64, [k * k, "keypoint_cells"]),
+         helper.make_tensor_value_info("corners", TensorProto.INT64, [4, "keypoints"]),
+         helper.make_tensor_value_info("weights", TensorProto.FLOAT, [4, "keypoints", 1])],
+        [helper.make_tensor_value_info("desc", TensorProto.FLOAT, ["keypoints", wf.shape[0]])], inits)
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     onnx.checker.check_model(proto)
     return proto.SerializeToString()

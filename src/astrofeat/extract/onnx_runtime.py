@@ -168,26 +168,23 @@ class OnnxExtractor(DenseExtractor):
 
     def describe(self, feat: np.ndarray, xy: np.ndarray) -> np.ndarray:
         """Descriptors ``(n, D)`` at level pixels ``xy (n, 2)`` from the head input ``feat (C, h, w)``: the
-        head on the cells bilinear sampling reads, blended as :func:`sample_descriptors` blends the dense map
-        (in float32)."""
+        head on the cells bilinear sampling reads, blended there as :func:`sample_descriptors` blends the
+        dense map (the cell graph does both, in float32)."""
         from astrofeat.extract.onnx_head import head_cells
 
         c, hs, ws = feat.shape
         if len(xy) == 0:
             return np.zeros((0, self.cell_session.get_outputs()[0].shape[-1]), np.float32)
         cells, inputs, taps, corners, fu, fv = head_cells(xy, self.stride, hs, ws, self.head.kernel)
-        rows = np.ascontiguousarray(feat.reshape(c, hs * ws).take(inputs, axis=1).T)
-        t, c0 = time.perf_counter(), time.process_time()
-        desc = self.cell_session.run(None, {"feat_cells": rows, "taps": taps})[0]  # (K, D)
-        self.cell_run_seconds[0] += time.perf_counter() - t
-        self.cell_run_seconds[1] += time.process_time() - c0
-        # the bilinear blend of the four corners and the L2 normalisation in float32: the cell graph's
-        # descriptors already differ from the dense map's by float32 rounding, so float64 buys nothing here
+        rows = feat.reshape(c, hs * ws).take(inputs, axis=1).T  # (U, C); ORT copies a transposed view itself
         fu, fv = fu.astype(np.float32), fv.astype(np.float32)
         weights = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])[:, :, None]  # (4, n, 1)
-        out = (desc[corners] * weights).sum(axis=0)  # (n, D)
-        norm = np.sqrt(np.einsum("nd,nd->n", out, out))[:, None]
-        return out / np.maximum(norm, np.float32(1e-12))
+        t, c0 = time.perf_counter(), time.process_time()
+        desc = self.cell_session.run(None, {"feat_cells": rows, "taps": taps, "corners": corners,
+                                            "weights": weights})[0]  # (n, D)
+        self.cell_run_seconds[0] += time.perf_counter() - t
+        self.cell_run_seconds[1] += time.process_time() - c0
+        return desc
 
     def extract(self, image: np.ndarray) -> Features:
         """As :meth:`DenseExtractor.extract`; with :attr:`head`, the descriptor head runs only where needed."""

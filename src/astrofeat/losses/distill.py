@@ -27,6 +27,24 @@ cell target splits detection as the student's cell does it:
             + mean_{cells with max K_t >= 0.5} -log( K_s(p*_c) / sum_{p in c} K_s(p) )
 
 with ``p*_c`` the teacher's maximum in cell ``c``: whether a cell holds a keypoint, and where in it.
+
+Two variants of that term (issue 14's cell diagnosis: with the student's descriptors, the teacher's
+choice of cells and the student's places in them score 16.6 % on validation, the student's own 12.5 %,
+the teacher's cells and places 22.2 %, ``tools/val_score.py --cells``). Extraction keeps the N best
+candidates by score, about 6 % of the cells at N = 0.001 h w, while the teacher scores more than half of
+all cells above 0.5 (bank of 12 000 crops: median odds ``K / (1 - K)`` of a cell maximum 12, its 94th
+percentile 66): the BCE above hardly tells 0.92 from 0.985, which is the difference between a cell
+outside and inside the top N. With eq. (1), ``K = s / (1 + s)`` for ``s = softplus(x)``, so the odds
+``K / (1 - K) = s`` and the log-odds ``log s`` is what ranks. ``presence="logodds"`` regresses the cell
+maxima's log-odds, clipped to [``LOGODDS_MIN``, ``LOGODDS_MAX``] (below, the empty sky's differences
+are noise):
+
+    L_presence = mean_cells ( clip(log s_s(c)) - clip(log s_t(c)) )²,   s(c) = K(c) / (1 - K(c)) at the cell maximum
+
+and ``location="odds"`` takes the share in the cell over the odds rather than the scores, so one
+pixel's share can approach 1 without driving the other 63 scores to 0:
+
+    L_location = mean_{held c} -log( s_s(p*_c) / sum_{p in c} s_s(p) )
 The "peak" descriptor target is the teacher's descriptor at ``p*_c`` (the point the student will detect
 there) instead of the cell mean.
 
@@ -61,6 +79,7 @@ from astrofeat.losses.common import loss_dtype, unpack_output
 
 CELL_TARGET_KEYS = ("cell_max", "cell_index", "cell_des")  # teacher_cell_targets(): a teacher bank's entries
 DETECTION_THRESHOLD = 0.5  # a teacher cell "holds a keypoint" where its maximum passes extraction's threshold
+LOGODDS_MIN, LOGODDS_MAX = -5.0, 8.0  # clip of the presence="logodds" targets: K = 0.0067 ... 0.99966
 
 
 @dataclass
@@ -82,6 +101,11 @@ class DistillLossConfig:
     # negatives of the InfoNCE term: the other keypoints of the same image ('image') or of the whole
     # batch ('batch': more negatives, from other crops too)
     descriptor_negatives: str = "image"
+    # cell detection target only: 'bce' (BCE of the cell maxima) or 'logodds' (squared error of their
+    # clipped log-odds, the quantity that ranks cells for the top N); where in the cell: 'score' (share of the
+    # scores K) or 'odds' (share of the odds K / (1 - K))
+    presence: str = "bce"
+    location: str = "score"
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple[str, ...]) -> None:
@@ -94,6 +118,10 @@ class DistillLossConfig:
         one_of("descriptor_cells", ("all", "held"))
         one_of("descriptor_loss", ("l2", "infonce"))
         one_of("descriptor_negatives", ("image", "batch"))
+        one_of("presence", ("bce", "logodds"))
+        one_of("location", ("score", "odds"))
+        if (self.presence, self.location) != ("bce", "score") and self.detection_target != "cell":
+            raise ValueError("loss.config.presence and loss.config.location apply to detection_target='cell' only")
         if self.descriptor_negatives != "image" and self.descriptor_loss != "infonce":
             raise ValueError("loss.config.descriptor_negatives applies to descriptor_loss='infonce' only")
         if self.descriptor_sampling == "bilinear" and self.descriptor_target != "peak":
@@ -192,18 +220,33 @@ def infonce_over_batch(des_s: Tensor, des_t: Tensor, held: Tensor, temperature: 
     return F.cross_entropy(logits, torch.arange(logits.shape[0], device=logits.device))
 
 
-def cell_detection_loss(det_s: Tensor, t_max: Tensor, t_idx: Tensor, held: Tensor, cell: int, eps: float = 1e-6
-                        ) -> Tensor:
-    """The cell detection term (module docstring): BCE of the cells' maxima + location cross-entropy.
+def log_odds(k: Tensor, eps: float = 1e-6) -> Tensor:
+    """``log(K / (1 - K))`` of scores in [0, 1], clamped to ``[eps, 1 - eps]`` first (eq. 1: ``log softplus(x)``)."""
+    k = k.clamp(eps, 1.0 - eps)
+    return torch.log(k) - torch.log1p(-k)
+
+
+def cell_detection_loss(det_s: Tensor, t_max: Tensor, t_idx: Tensor, held: Tensor, cell: int, eps: float = 1e-6,
+                        presence: str = "bce", location: str = "score") -> Tensor:
+    """The cell detection term (module docstring): presence of the cells' maxima (BCE or log-odds
+    regression) + location cross-entropy (share of the scores or of the odds).
 
     ``t_max, t_idx``: the teacher's :func:`cell_peaks`; ``held (B, 1, H/cell, W/cell)``: cells whose
     teacher maximum passes the detection threshold."""
     s_cells = F.pixel_unshuffle(det_s, cell)  # (B, cell², h, w)
-    presence = binary_cross_entropy(s_cells.amax(dim=1, keepdim=True), t_max).mean()
+    s_max = s_cells.amax(dim=1, keepdim=True)
+    if presence == "logodds":
+        clip = (LOGODDS_MIN, LOGODDS_MAX)
+        presence_term = (log_odds(s_max).clamp(*clip) - log_odds(t_max).clamp(*clip)).pow(2).mean()
+    else:
+        presence_term = binary_cross_entropy(s_max, t_max).mean()
+    if location == "odds":
+        s_cells = s_cells.clamp(0.0, 1.0 - eps)
+        s_cells = s_cells / (1.0 - s_cells)
     share = s_cells.gather(1, t_idx) / s_cells.sum(dim=1, keepdim=True).clamp_min(eps)
     held = held.to(share.dtype)
-    location = -(torch.log(share.clamp_min(eps)) * held).sum() / held.sum().clamp_min(1.0)
-    return presence + location
+    location_term = -(torch.log(share.clamp_min(eps)) * held).sum() / held.sum().clamp_min(1.0)
+    return presence_term + location_term
 
 
 class DistillLoss(nn.Module):
@@ -316,7 +359,8 @@ class DistillLoss(nn.Module):
         else:
             descriptor = (student_des - target_des).pow(2).sum(1).mean()
         if cfg.detection_target == "cell":
-            detection = cell_detection_loss(det_s, t_max, t_idx, held, cell)
+            detection = cell_detection_loss(det_s, t_max, t_idx, held, cell, presence=cfg.presence,
+                                            location=cfg.location)
         else:
             detection = binary_cross_entropy(det_s, target_det).mean()
         return descriptor, detection
