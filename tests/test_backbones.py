@@ -64,6 +64,13 @@ def test_stride4_stem_replaces_everything_up_to_stride_4(name: str, first: int, 
     with torch.no_grad():
         assert net[0](torch.rand(1, 1, 64, 72)).shape == (1, c4, 16, 18)
         assert net(torch.rand(2, 1, 64, 72)).shape == (2, net.out_channels, 8, 9)
+    dw = build_truncated(name, in_channels=1, stem="s4dw", stem_channels=40).eval()  # the 3x3 factored
+    assert [type(m).__name__ for m in dw[0]][3:] == ["Conv2d", "BatchNorm2d", "Hardswish", "Conv2d", "BatchNorm2d"]
+    assert dw[0][3].groups == 40 and dw[0][3].kernel_size == (3, 3) and dw[0][6].kernel_size == (1, 1)
+    assert dw[0][6].out_channels == c4 and dw.first_block == first
+    assert sum(p.numel() for p in dw[0].parameters()) < sum(p.numel() for p in net[0].parameters()) / 3
+    with torch.no_grad():
+        assert dw(torch.rand(2, 1, 64, 72)).shape == (2, net.out_channels, 8, 9)
     with pytest.raises(ValueError, match="unknown stem"):
         build_truncated(name, stem="s2")
 

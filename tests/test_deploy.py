@@ -423,12 +423,13 @@ def test_sparse_descriptor_head_gives_the_dense_graphs_features(lafe) -> None:
     assert set(maps) == {"det", "qlt", "feat"} and maps["feat"].shape[1:] == (12, 16)
 
 
-def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path) -> None:
-    """LAFE with the stride-4 stem and the GIRB detection block (model.config.stem=s4,
-    det_head=girb): ORT equals torch on the dense maps, the
+@pytest.mark.parametrize("overrides", [["stem=s4", "det_head=girb"], ["stem=s4dw"]])
+def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overrides: list) -> None:
+    """LAFE with a stride-4 stem (model.config.stem=s4 with the GIRB detection block det_head=girb, and
+    the factored stem s4dw): ORT equals torch on the dense maps, the
     descriptor head is found and run on cells only, and the keypoints are the torch path's."""
     torch.manual_seed(1)
-    model = build("lafe", overrides=["stem=s4", "det_head=girb"]).eval()
+    model = build("lafe", overrides=overrides).eval()
     for m in model.modules():
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.uniform_(-0.1, 0.1)

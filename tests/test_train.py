@@ -569,8 +569,19 @@ def test_stem_transfer_keeps_the_rest_and_learns_the_old_stride4_features(tiny, 
     with torch.no_grad():
         torch.testing.assert_close(again(x)["det"], net(x)["det"])
     assert again.config.stem == "s4" and again.config.stem_channels == 16
-    with pytest.raises(ValueError, match="backbone's own stem"):
-        stem_transfer_model(net)
+    with pytest.raises(ValueError, match="stem differs"):
+        stem_transfer_model(net)  # s4 -> s4 replaces nothing
+    # s4 -> s4dw: the factored stem replaces the s4 stem, starts from its 6x6 conv and BN, keeps the rest
+    dw, old_dw = stem_transfer_model(net, stem_channels=16, stem="s4dw")
+    assert dw.config.stem == "s4dw" and len(old_dw) == 1 and dw.backbone.first_block == first
+    net_state = net.state_dict()
+    for k, v in dw.state_dict().items():
+        if not k.startswith("backbone.0.") or k.split(".")[2] in ("0", "1"):
+            assert torch.equal(v, net_state[k]), k
+    log_dw: list = []
+    net_dw = transfer_stem(net, bank, steps=60, batch=4, lr=3e-3, stem_channels=16, progress=False, log=log_dw,
+                           stem="s4dw")
+    assert log_dw[-1][2] < log_dw[0][2] and net_dw.config.stem == "s4dw"
     run_cfg = config(tiny, "lafe", "distill", steps=2, teacher=teacher, **CELL_LOSS,
                      **{"distill.bank": str(bank), "train.init": str(ckpt), "model.config.stem": "s4",
                         "model.config.stem_channels": 16, "train.val_every": 100})

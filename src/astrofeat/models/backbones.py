@@ -154,7 +154,7 @@ def truncated_blocks(spec: BackboneSpec, stride: int = 8, last_width: int | None
     return tuple(kept)
 
 
-STEMS = ("backbone", "s4")
+STEMS = ("backbone", "s4", "s4dw")
 
 
 class Stride4Stem(nn.Sequential):
@@ -162,6 +162,9 @@ class Stride4Stem(nn.Sequential):
     then a 3x3 convolution (BN, linear, as a GIRB's projection) to ``out_channels``: 14 px of
     receptive field (the replaced MobileNetV3 layers: 19); with a 1x1 projection the stem fitted the old
     stride-4 features to a relative error of 0.66 instead of 0.50 (``astrofeat stem-transfer``, 1500 steps).
+    ``separable=True`` (``stem="s4dw"``) factors that 3x3 convolution into a 3x3 depthwise one (BN,
+    hard-swish) and a 1x1 projection (BN): the same receptive field for 1/7 of the multiplications (the
+    dense 3x3 was 170 M of LAFE's ~0.5 G multiply-adds at 512² and 4.5 of its 15 ms in ONNX Runtime).
     (B, C_in, H, W) -> (B, out_channels, H/4, W/4).
 
     It stands in for a backbone's stem and every block up to stride 4 (MobileNetV3-Large: the stem
@@ -171,11 +174,14 @@ class Stride4Stem(nn.Sequential):
     the backbone stem's ``4 i``, so the stride-8 blocks after it see the geometry they were trained on.
     """
 
-    def __init__(self, in_channels: int, hidden: int, out_channels: int) -> None:
-        super().__init__(
-            nn.Conv2d(in_channels, hidden, 6, 4, 2, bias=False), nn.BatchNorm2d(hidden), make_activation("hardswish"),
-            nn.Conv2d(hidden, out_channels, 3, 1, 1, bias=False), nn.BatchNorm2d(out_channels),
-        )
+    def __init__(self, in_channels: int, hidden: int, out_channels: int, separable: bool = False) -> None:
+        first = (nn.Conv2d(in_channels, hidden, 6, 4, 2, bias=False), nn.BatchNorm2d(hidden), make_activation("hardswish"))
+        if separable:
+            rest = (nn.Conv2d(hidden, hidden, 3, 1, 1, groups=hidden, bias=False), nn.BatchNorm2d(hidden),
+                    make_activation("hardswish"), nn.Conv2d(hidden, out_channels, 1, bias=False), nn.BatchNorm2d(out_channels))
+        else:
+            rest = (nn.Conv2d(hidden, out_channels, 3, 1, 1, bias=False), nn.BatchNorm2d(out_channels))
+        super().__init__(*first, *rest)
 
 
 def stride4_split(blocks: tuple[GIRBConfig, ...]) -> int:
@@ -193,7 +199,8 @@ class TruncatedBackbone(nn.Sequential):
 
     ``stem="backbone"``: the network's own 3x3 stride-2 stem and all its blocks (the paper's LAFE);
     ``stem="s4"``: a :class:`Stride4Stem` of ``stem_channels`` hidden channels in place of the stem and
-    the blocks up to stride 4 (``self.first_block`` = index of the first backbone block kept)."""
+    the blocks up to stride 4 (``self.first_block`` = index of the first backbone block kept); ``"s4dw"``:
+    the same with its 3x3 projection factored (``Stride4Stem(separable=True)``)."""
 
     def __init__(self, name: str, in_channels: int = 1, stride: int = 8, last_width: int | None = None,
                  stem: str = "backbone", stem_channels: int = 48) -> None:
@@ -201,11 +208,11 @@ class TruncatedBackbone(nn.Sequential):
             raise ValueError(f"unknown stem {stem!r}; expected one of {STEMS}")
         spec = backbone_spec(name)
         blocks = truncated_blocks(spec, stride, last_width)
-        if stem == "s4":
+        if stem in ("s4", "s4dw"):
             first = stride4_split(blocks)
             if first == 0:
-                raise ValueError(f"{name}: no block at stride 2-4 for the s4 stem to replace")
-            head = Stride4Stem(in_channels, stem_channels, blocks[first - 1].out_channels)
+                raise ValueError(f"{name}: no block at stride 2-4 for the {stem} stem to replace")
+            head = Stride4Stem(in_channels, stem_channels, blocks[first - 1].out_channels, separable=stem == "s4dw")
         else:
             first = 0
             head = ConvNormAct(in_channels, spec.stem_channels, 3, 2, activation=spec.stem_activation)

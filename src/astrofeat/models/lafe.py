@@ -32,7 +32,8 @@ class LafeConfig:
     ``desc_kernel`` and activation ``desc_activation`` (Fig. 4: hard-swish or ReLU6). ``stem``:
     ``"backbone"`` (the paper's: the backbone's own stem and blocks) or ``"s4"`` (not in the paper: a
     6x6 stride-4 convolution of ``stem_channels`` channels and a 3x3 projection in place of everything
-    up to stride 4, :class:`~astrofeat.models.backbones.Stride4Stem`). ``det_head``: ``"conv"`` (the
+    up to stride 4, :class:`~astrofeat.models.backbones.Stride4Stem`) or ``"s4dw"`` (that stem with its 3x3
+    projection factored into depthwise + 1x1, ~4 ms less at 512² on one core). ``det_head``: ``"conv"`` (the
     paper's single 1x1 conv) or ``"girb"`` (not in the paper: a residual GIRB of expansion
     ``det_expansion``, 3x3, hard-swish, before that conv, so each cell's 64 scores see its neighbours;
     its projection's BN scale starts at 0, so the block starts as the identity and a trained ``conv``

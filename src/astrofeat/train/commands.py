@@ -92,12 +92,13 @@ def stem_transfer_cmd(
     batch: int = typer.Option(16, "--batch", help="crops per step"),
     lr: float = typer.Option(3e-3, "--lr", help="Adam learning rate (cosine decay)"),
     stem_channels: int = typer.Option(48, "--stem-channels", help="hidden channels of the stride-4 stem"),
+    stem: str = typer.Option("s4", "--stem", help="the new stem: s4 (6x6/4 conv + 3x3) or s4dw (its 3x3 factored)"),
     threads: int = typer.Option(0, "--threads", help="torch threads (0 = torch's default)"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
 ) -> None:
-    """Make the fast-stem LAFE (model.config.stem=s4) of SOURCE: its stride-8 blocks and heads, and a
+    """Make the fast-stem LAFE (model.config.stem=s4 or s4dw) of SOURCE: its stride-8 blocks and heads, and a
     stride-4 stem trained to reproduce SOURCE's stride-4 features on the bank's crops
-    (train/stem_transfer.py). Distil the result with `train.init=OUT model.config.stem=s4`."""
+    (train/stem_transfer.py). Distil the result with `train.init=OUT model.config.stem=STEM`."""
     import torch
 
     from astrofeat.lock import output_lock
@@ -111,8 +112,8 @@ def stem_transfer_cmd(
         log: list = []
         with output_lock(out, "stem-transfer"):
             net = transfer_stem(src, bank, steps=steps, batch=batch, lr=lr, stem_channels=stem_channels,
-                               progress=progress, log=log)
-            notes = (f"stem-transfer from {source}: stride-4 stem ({stem_channels} channels) regressed on "
+                               progress=progress, log=log, stem=stem)
+            notes = (f"stem-transfer from {source}: stride-4 stem {stem} ({stem_channels} channels) regressed on "
                      f"{bank} for {steps} steps of {batch} crops, lr {lr}; final relative feature error "
                      f"{log[-1][2]:.4f}" if log else "")
             save_checkpoint(net, out, meta={"steps": steps, "notes": notes})
@@ -120,7 +121,7 @@ def stem_transfer_cmd(
         raise typer.BadParameter(str(e)) from None
     for step, loss, rel in log[::max(1, len(log) // 6)] + log[-1:]:
         typer.echo(f"step {step}: loss {loss:.5g}, relative error {rel:.4f}")
-    typer.echo(f"{out}: LAFE with stem s4 ({sum(p.numel() for p in net.parameters())} parameters)")
+    typer.echo(f"{out}: LAFE with stem {stem} ({sum(p.numel() for p in net.parameters())} parameters)")
 
 
 def register(app: typer.Typer) -> None:

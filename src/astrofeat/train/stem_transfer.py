@@ -2,7 +2,8 @@
 
 ``astrofeat stem-transfer SOURCE --bank BANK --out CKPT`` builds the LAFE of ``SOURCE``'s
 configuration with ``stem="s4"`` (:class:`~astrofeat.models.backbones.Stride4Stem` in place of the
-backbone's stem and its blocks up to stride 4), copies every other weight (the stride-8 blocks, the
+backbone's stem and its blocks up to stride 4; ``--stem s4dw`` for its factored form, also from an ``s4``
+LAFE, whose stem is then the one replaced), copies every other weight (the stride-8 blocks, the
 detection and descriptor heads) and trains only the new stem, the rest frozen, to reproduce the old
 layers' output on the teacher bank's crops:
 
@@ -24,17 +25,22 @@ import torch
 from torch import nn
 
 
-def stem_transfer_model(source, stem_channels: int = 48) -> tuple[nn.Module, nn.Module]:
-    """``(new, old_layers)``: the ``stem="s4"`` LAFE of ``source``'s config with every weight but the
-    stem copied from ``source`` (a LAFE of ``stem="backbone"``), and the source's layers the stem
-    replaces (stem + blocks up to stride 4), frozen."""
+def stem_transfer_model(source, stem_channels: int = 48, stem: str = "s4") -> tuple[nn.Module, nn.Module]:
+    """``(new, old_layers)``: the ``stem`` LAFE of ``source``'s config with every weight but the stem copied
+    from ``source``, and the source's layers the new stem replaces, frozen: for a source with the backbone's
+    own stem, that stem and its blocks up to stride 4; for a source with a stride-4 stem of another kind
+    (``s4`` -> ``s4dw``), that stem, whose first convolution and BN (the same shapes) start the new one."""
+    from astrofeat.models.backbones import STEMS
     from astrofeat.models.registry import build
 
-    if type(source).__name__ != "LAFE" or getattr(source.config, "stem", "backbone") != "backbone":
-        raise ValueError(f"stem-transfer needs a LAFE with the backbone's own stem, got "
-                         f"{type(source).__name__} (stem {getattr(getattr(source, 'config', None), 'stem', '?')!r})")
-    new = build(source.arch_name, replace(source.config, stem="s4", stem_channels=stem_channels))
-    first = new.backbone.first_block
+    if stem not in STEMS or stem == "backbone":
+        raise ValueError(f"stem-transfer: the new stem must be one of {[s for s in STEMS if s != 'backbone']}, got {stem!r}")
+    source_stem = getattr(getattr(source, "config", None), "stem", None)
+    if type(source).__name__ != "LAFE" or source_stem not in STEMS or source_stem == stem:
+        raise ValueError(f"stem-transfer needs a LAFE whose stem differs from the new {stem!r}, got "
+                         f"{type(source).__name__} (stem {source_stem!r})")
+    new = build(source.arch_name, replace(source.config, stem=stem, stem_channels=stem_channels))
+    first = new.backbone.first_block if source_stem == "backbone" else 0  # source blocks the new stem replaces
     old_modules = list(source.backbone)
     new_state = new.state_dict()
     for k, v in source.state_dict().items():
@@ -42,6 +48,9 @@ def stem_transfer_model(source, stem_channels: int = 48) -> tuple[nn.Module, nn.
             idx, rest = k.split(".", 2)[1:]
             idx = int(idx)
             if idx <= first:  # the stem (0) and blocks 1..first, replaced
+                if idx == 0 and source_stem != "backbone" and rest.split(".")[0] in ("0", "1") \
+                        and new_state[k].shape == v.shape:
+                    new_state[k] = v.clone()  # the 6x6 stride-4 conv and its BN: a warm start
                 continue
             k = f"backbone.{idx - first}.{rest}"
         if new_state[k].shape != v.shape:
@@ -62,14 +71,15 @@ def _errors(out: torch.Tensor, target: torch.Tensor) -> tuple[float, float]:
 
 
 def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, lr: float = 3e-3,
-                  stem_channels: int = 48, seed: int = 0, progress: bool = True, log: list | None = None) -> nn.Module:
+                  stem_channels: int = 48, seed: int = 0, progress: bool = True, log: list | None = None,
+                  stem: str = "s4") -> nn.Module:
     """Train the new stem of :func:`stem_transfer_model` on the bank's crops (Adam, cosine decay to
     0.01 lr; the other weights frozen and left bit-identical). Returns the new network in eval mode;
     ``log`` (if given) receives ``(step, loss, relative error)`` every 50 steps, the relative error
     being ``||new - old|| / ||old||`` on that batch."""
     from astrofeat.train.teacher_bank import open_bank
 
-    new, old = stem_transfer_model(source, stem_channels)
+    new, old = stem_transfer_model(source, stem_channels, stem)
     images = open_bank(bank)[1]["image"]
     stem = new.backbone[0]
     for p in new.parameters():
