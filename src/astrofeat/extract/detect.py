@@ -159,9 +159,12 @@ def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, bor
     # the rest is per candidate (a few thousand of 512^2 pixels): the raw threshold, the score, and the
     # plateau rule (a saturated map would make every pixel a maximum): of tied maxima keep only those
     # without a tied maximum before them in raster order (left, upper left, above, upper right)
-    keep = det[ys, xs] >= threshold
-    xs, ys = xs[keep], ys[keep]
-    scores = det[ys, xs] * qlt[ys, xs]
+    flat = ys * w + xs
+    raw = det.ravel()[flat]
+    keep = raw >= threshold
+    if not keep.all():
+        xs, ys, flat, raw = xs[keep], ys[keep], flat[keep], raw[keep]
+    scores = raw * qlt.ravel()[flat]
     local = (ys - o) * wr + (xs - o)  # index into the region's maps
     sm, pk = smooth.ravel(), peaks.ravel()
 
