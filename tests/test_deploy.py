@@ -423,11 +423,11 @@ def test_sparse_descriptor_head_gives_the_dense_graphs_features(lafe) -> None:
     assert set(maps) == {"det", "qlt", "feat"} and maps["feat"].shape[1:] == (12, 16)
 
 
-@pytest.mark.parametrize("overrides", [["stem=s4", "det_head=girb"], ["stem=s4dw"]])
+@pytest.mark.parametrize("overrides", [["stem=s4", "det_head=girb"], ["stem=s4dw"], ["stem=s4dw", "desc_kernel=1"]])
 def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overrides: list) -> None:
-    """LAFE with a stride-4 stem (model.config.stem=s4 with the GIRB detection block det_head=girb, and
-    the factored stem s4dw): ORT equals torch on the dense maps, the
-    descriptor head is found and run on cells only, and the keypoints are the torch path's."""
+    """LAFE with a stride-4 stem (model.config.stem=s4 with the GIRB detection block det_head=girb, the
+    factored stem s4dw, and that with a pointwise descriptor head desc_kernel=1): ORT equals torch on the
+    dense maps, the descriptor head is found and run on cells only, and the keypoints are the torch path's."""
     torch.manual_seed(1)
     model = build("lafe", overrides=overrides).eval()
     for m in model.modules():
@@ -440,7 +440,7 @@ def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overr
     ckpt = save_checkpoint(model, tmp_path / "s4", {"notes": "random, for tests"})
     export_model(ckpt, tmp_path / "s4.onnx", exporter="torchscript")
     oex = OnnxExtractor(tmp_path / "s4.onnx", SINGLE, threads=1)
-    assert oex.head is not None and oex.stride == 8
+    assert oex.head is not None and oex.stride == 8 and oex.head.kernel == model.config.desc_kernel
     tex = DenseExtractor(model, SINGLE)
     x = resize_image(_image(96, 128, seed=5), 128, 96)
     a, b = tex.dense_maps(x), OnnxExtractor(tmp_path / "s4.onnx", SINGLE, threads=1, sparse_head=False).dense_maps(x)

@@ -619,3 +619,29 @@ def test_a_det_block_starts_as_the_identity_from_a_lafe_without_one(tiny, teache
                    **{"train.init": str(ckpt), "model.config.desc_se": True})
     with pytest.raises(ValueError, match="does not fit model.config"):
         Trainer(other, tmp_path / "run2")
+
+
+def test_head_kernel1_sums_the_depthwise_taps():
+    """tools/head_kernel1.py: every weight copied, each 3x3 depthwise filter replaced by its taps' sum, so on a
+    uniform image (uniform features away from the border) the pointwise head gives the 3x3 head's descriptors."""
+    import importlib.util
+
+    from astrofeat.models.registry import build
+
+    spec = importlib.util.spec_from_file_location("head_kernel1", Path(__file__).parents[1] / "tools" / "head_kernel1.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    torch.manual_seed(3)
+    source = build("lafe", overrides=["stem=s4dw"]).eval()
+    new = tool.kernel1_model(source)
+    assert new.config.desc_kernel == 1
+    src = source.state_dict()
+    for k, v in new.state_dict().items():
+        want = src[k].sum(dim=(2, 3), keepdim=True) if k == "descriptor.0.depthwise.0.weight" else src[k]
+        assert torch.equal(v, want), k
+    x = torch.full((1, 1, 256, 256), 0.4)
+    with torch.no_grad():
+        a, b = source(x)["des"], new(x)["des"]
+    torch.testing.assert_close(b[..., 12:20, 12:20], a[..., 12:20, 12:20], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="k x k"):
+        tool.kernel1_model(new)
