@@ -423,7 +423,8 @@ def test_sparse_descriptor_head_gives_the_dense_graphs_features(lafe) -> None:
     assert set(maps) == {"det", "qlt", "feat"} and maps["feat"].shape[1:] == (12, 16)
 
 
-@pytest.mark.parametrize("overrides", [["stem=s4", "det_head=girb"], ["stem=s4dw"], ["stem=s4dw", "desc_kernel=1"]])
+@pytest.mark.parametrize("overrides", [["stem=s4", "det_head=girb"], ["stem=s4dw"], ["stem=s4dw", "desc_kernel=1"],
+                                       ["stem=s4dw", "det_head=s4place"]])
 def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overrides: list) -> None:
     """LAFE with a stride-4 stem (model.config.stem=s4 with the GIRB detection block det_head=girb, the
     factored stem s4dw, and that with a pointwise descriptor head desc_kernel=1): ORT equals torch on the
@@ -437,6 +438,8 @@ def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overr
             m.weight.data.uniform_(0.5, 1.5)  # the det block's zero-initialised scale too
     with torch.no_grad():
         model.detector.weight.mul_(30.0)
+        if model.place4 is not None:  # zero-initialised: give the stride-4 place offsets a value to export
+            model.place4.weight.normal_(0.0, 3.0)
     ckpt = save_checkpoint(model, tmp_path / "s4", {"notes": "random, for tests"})
     export_model(ckpt, tmp_path / "s4.onnx", exporter="torchscript")
     oex = OnnxExtractor(tmp_path / "s4.onnx", SINGLE, threads=1)

@@ -211,3 +211,25 @@ def test_macs_counted() -> None:
                               torch.nn.Flatten(), torch.nn.Linear(8, 2))
     assert count_macs(net, 16, 16) == 16 * 16 * 8 * 9 + 16
     assert 0.5e9 < count_macs(build("lafe")) < 2e9
+
+
+def test_lafe_s4place_starts_as_the_conv_head_and_needs_a_stride4_stem():
+    """det_head='s4place': a zero-initialised 1x1 conv of the stride-4 stem's map adds a logit offset per pixel
+    of its 4x4 cell; a conv-head LAFE's weights start it unchanged (only place4.* missing, LAFE.new_modules)."""
+    from dataclasses import replace
+
+    from astrofeat.models.registry import build
+
+    torch.manual_seed(0)
+    base = build("lafe", overrides=["stem=s4dw"]).eval()
+    net = build("lafe", replace(base.config, det_head="s4place")).eval()
+    missing = net.load_state_dict(base.state_dict(), strict=False).missing_keys
+    assert sorted(missing) == ["place4.bias", "place4.weight"] and net.new_modules() == ("place4.",)
+    x = torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        assert torch.equal(net(x)["det"], base(x)["det"])
+        net.place4.bias.copy_(torch.arange(16.0))  # offset k lands on pixel (k // 4, k % 4) of every 4x4 cell
+        diff = net(x, raw=True)["det_logits"] - base(x, raw=True)["det_logits"]
+    assert torch.allclose(diff[0, 0, 4:8, 8:12], torch.arange(16.0).view(4, 4))
+    with pytest.raises(ValueError, match="stride-4 stem"):
+        build("lafe", overrides=["det_head=s4place"])

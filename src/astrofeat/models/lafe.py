@@ -22,7 +22,7 @@ from astrofeat.models.backbones import BACKBONES, build_truncated
 from astrofeat.models.base import DenseFeatureNet
 from astrofeat.models.blocks import ACTIVATIONS, GIRB, GIRBConfig, make_divisible, softplus_score
 
-DET_HEADS = ("conv", "girb")
+DET_HEADS = ("conv", "girb", "s4place")
 
 
 @dataclass
@@ -37,7 +37,9 @@ class LafeConfig:
     paper's single 1x1 conv) or ``"girb"`` (not in the paper: a residual GIRB of expansion
     ``det_expansion``, 3x3, hard-swish, before that conv, so each cell's 64 scores see its neighbours;
     its projection's BN scale starts at 0, so the block starts as the identity and a trained ``conv``
-    LAFE can start it, :meth:`LAFE.new_modules`)."""
+    LAFE can start it, :meth:`LAFE.new_modules`) or ``"s4place"`` (not in the paper: with a stride-4 stem, a 1x1
+    conv of the stem's map adds a logit offset to each pixel of its 4x4 cell, for the place of the keypoint
+    inside the 8x8 cell; zero-initialised, so a trained ``conv`` LAFE starts it unchanged)."""
 
     backbone: str = "mn3"
     desc_se: bool = False
@@ -92,16 +94,32 @@ class LAFE(DenseFeatureNet):
             self.det_block = GIRB(GIRBConfig(c, c * cfg.det_expansion, c, 3, 1, "hardswish", 0, "relu", "hardsigmoid"))
             nn.init.zeros_(self.det_block.project[1].weight)  # residual branch off: the block starts as the identity
         self.detector = nn.Conv2d(c, self.cell * self.cell, 1)
+        self.place4 = None
+        if cfg.det_head == "s4place":
+            if cfg.stem not in ("s4", "s4dw"):
+                raise ValueError(f"LAFE det_head='s4place' reads the stride-4 stem's map: needs stem s4 or s4dw, "
+                                 f"got {cfg.stem!r}")
+            c4 = self.backbone[0][-1].num_features  # the stem's last BN: its output width
+            self.place4 = nn.Conv2d(c4, 16, 1)  # a logit offset per pixel of each 4x4 stride-4 cell
+            nn.init.zeros_(self.place4.weight)
+            nn.init.zeros_(self.place4.bias)  # starts as the conv head exactly
         self.descriptor = nn.Sequential(GIRB(descriptor_girb(cfg.backbone, c, cfg)),
                                         nn.Conv2d(cfg.desc_channels, cfg.descriptor_dim, 1))
 
     def new_modules(self) -> tuple[str, ...]:
         """State-dict prefixes a ``train.init`` start may lack: modules of this config that start as the
         identity (``det_block`` with ``det_head="girb"``), so a LAFE without them starts the same function."""
-        return ("det_block.",) if self.config.det_head == "girb" else ()
+        return {"girb": ("det_block.",), "s4place": ("place4.",)}.get(self.config.det_head, ())
 
     def forward(self, x: torch.Tensor, raw: bool = False) -> dict[str, torch.Tensor]:
         self.check_input(x)
-        f = self.backbone(x)
-        det_logits = F.pixel_shuffle(self.detector(self.det_block(f)), self.cell)  # (B, 64, h, w) -> (B, 1, 8h, 8w)
+        if self.place4 is None:
+            f = self.backbone(x)
+            det_logits = F.pixel_shuffle(self.detector(self.det_block(f)), self.cell)  # (B, 64, h, w) -> (B, 1, 8h, 8w)
+        else:
+            f4 = self.backbone[0](x)  # (B, C4, H/4, W/4)
+            f = f4
+            for block in list(self.backbone)[1:]:
+                f = block(f)
+            det_logits = F.pixel_shuffle(self.detector(f), self.cell) + F.pixel_shuffle(self.place4(f4), 4)
         return self.output(self.descriptor(f), det_logits, softplus_score(det_logits), None, None, raw)
