@@ -179,8 +179,7 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float) -> bytes:
              ((we[:, :, 0, 0].T, "we"), (be, "be"), (bd, "bd"), (w_pf, "wpf"), (b_pf, "bpf"),
               (np.zeros((1, e)), "zero_row"), (np.array(eps), "eps"), (np.array(1e-12), "eps_blend"))]
     inits += [numpy_helper.from_array(np.array([1], np.int64), "axis1"),
-              numpy_helper.from_array(np.array([0], np.int64), "axis0"),
-              numpy_helper.from_array(np.array([2], np.int64), "axis2")]
+              numpy_helper.from_array(np.array([0], np.int64), "axis0")]
     nodes = [helper.make_node("Gemm", ["feat_cells", "we", "be"], ["e_lin"])]
     nodes += _copy_activation(act1, "e_lin", "e_act", "a1", inits)
     nodes.append(helper.make_node("Concat", ["e_act", "zero_row"], ["e_pad"], axis=0))

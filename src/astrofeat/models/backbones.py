@@ -154,7 +154,8 @@ def truncated_blocks(spec: BackboneSpec, stride: int = 8, last_width: int | None
     return tuple(kept)
 
 
-STEMS = ("backbone", "s4", "s4dw")
+STRIDE4_STEMS = ("s4", "s4dw")  # Stride4Stem in place of the stem and the blocks up to stride 4
+STEMS = ("backbone", *STRIDE4_STEMS)
 
 
 class Stride4Stem(nn.Sequential):
@@ -208,7 +209,7 @@ class TruncatedBackbone(nn.Sequential):
             raise ValueError(f"unknown stem {stem!r}; expected one of {STEMS}")
         spec = backbone_spec(name)
         blocks = truncated_blocks(spec, stride, last_width)
-        if stem in ("s4", "s4dw"):
+        if stem in STRIDE4_STEMS:
             first = stride4_split(blocks)
             if first == 0:
                 raise ValueError(f"{name}: no block at stride 2-4 for the {stem} stem to replace")

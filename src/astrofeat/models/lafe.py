@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from astrofeat.models.backbones import BACKBONES, build_truncated
+from astrofeat.models.backbones import BACKBONES, STRIDE4_STEMS, build_truncated
 from astrofeat.models.base import DenseFeatureNet
 from astrofeat.models.blocks import ACTIVATIONS, GIRB, GIRBConfig, make_divisible, softplus_score
 
@@ -96,9 +96,9 @@ class LAFE(DenseFeatureNet):
         self.detector = nn.Conv2d(c, self.cell * self.cell, 1)
         self.place4 = None
         if cfg.det_head == "s4place":
-            if cfg.stem not in ("s4", "s4dw"):
-                raise ValueError(f"LAFE det_head='s4place' reads the stride-4 stem's map: needs stem s4 or s4dw, "
-                                 f"got {cfg.stem!r}")
+            if cfg.stem not in STRIDE4_STEMS:
+                raise ValueError(f"LAFE det_head='s4place' reads the stride-4 stem's map: needs a stem of "
+                                 f"{STRIDE4_STEMS}, got {cfg.stem!r}")
             c4 = self.backbone[0][-1].num_features  # the stem's last BN: its output width
             self.place4 = nn.Conv2d(c4, 16, 1)  # a logit offset per pixel of each 4x4 stride-4 cell
             nn.init.zeros_(self.place4.weight)
@@ -113,13 +113,10 @@ class LAFE(DenseFeatureNet):
 
     def forward(self, x: torch.Tensor, raw: bool = False) -> dict[str, torch.Tensor]:
         self.check_input(x)
-        if self.place4 is None:
-            f = self.backbone(x)
-            det_logits = F.pixel_shuffle(self.detector(self.det_block(f)), self.cell)  # (B, 64, h, w) -> (B, 1, 8h, 8w)
-        else:
-            f4 = self.backbone[0](x)  # (B, C4, H/4, W/4)
-            f = f4
-            for block in list(self.backbone)[1:]:
-                f = block(f)
-            det_logits = F.pixel_shuffle(self.detector(f), self.cell) + F.pixel_shuffle(self.place4(f4), 4)
+        f = f4 = self.backbone[0](x)  # the stem's map; (B, C4, H/4, W/4) for a stride-4 stem
+        for block in list(self.backbone)[1:]:
+            f = block(f)
+        det_logits = F.pixel_shuffle(self.detector(self.det_block(f)), self.cell)  # (B, 64, h, w) -> (B, 1, 8h, 8w)
+        if self.place4 is not None:
+            det_logits = det_logits + F.pixel_shuffle(self.place4(f4), 4)
         return self.output(self.descriptor(f), det_logits, softplus_score(det_logits), None, None, raw)

@@ -30,11 +30,11 @@ def stem_transfer_model(source, stem_channels: int = 48, stem: str = "s4") -> tu
     from ``source``, and the source's layers the new stem replaces, frozen: for a source with the backbone's
     own stem, that stem and its blocks up to stride 4; for a source with a stride-4 stem of another kind
     (``s4`` -> ``s4dw``), that stem, whose first convolution and BN (the same shapes) start the new one."""
-    from astrofeat.models.backbones import STEMS
+    from astrofeat.models.backbones import STEMS, STRIDE4_STEMS
     from astrofeat.models.registry import build
 
-    if stem not in STEMS or stem == "backbone":
-        raise ValueError(f"stem-transfer: the new stem must be one of {[s for s in STEMS if s != 'backbone']}, got {stem!r}")
+    if stem not in STRIDE4_STEMS:
+        raise ValueError(f"stem-transfer: the new stem must be one of {STRIDE4_STEMS}, got {stem!r}")
     source_stem = getattr(getattr(source, "config", None), "stem", None)
     if type(source).__name__ != "LAFE" or source_stem not in STEMS or source_stem == stem:
         raise ValueError(f"stem-transfer needs a LAFE whose stem differs from the new {stem!r}, got "
@@ -48,7 +48,7 @@ def stem_transfer_model(source, stem_channels: int = 48, stem: str = "s4") -> tu
             idx, rest = k.split(".", 2)[1:]
             idx = int(idx)
             if idx <= first:  # the stem (0) and blocks 1..first, replaced
-                if idx == 0 and source_stem != "backbone" and rest.split(".")[0] in ("0", "1") \
+                if idx == 0 and source_stem in STRIDE4_STEMS and rest.split(".")[0] in ("0", "1") \
                         and new_state[k].shape == v.shape:
                     new_state[k] = v.clone()  # the 6x6 stride-4 conv and its BN: a warm start
                 continue
@@ -81,24 +81,24 @@ def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, 
 
     new, old = stem_transfer_model(source, stem_channels, stem)
     images = open_bank(bank)[1]["image"]
-    stem = new.backbone[0]
+    trained = new.backbone[0]  # the new stem
     for p in new.parameters():
         p.requires_grad_(False)
-    for p in stem.parameters():
+    for p in trained.parameters():
         p.requires_grad_(True)
-    opt = torch.optim.Adam(stem.parameters(), lr=lr)
+    opt = torch.optim.Adam(trained.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * s / steps)))
     rng = np.random.default_rng(seed)
-    stem.train()
+    trained.train()
     with torch.no_grad():  # data-dependent start: the projection's BN gives each channel the target's mean and spread
         idx = np.sort(rng.choice(len(images), size=min(64, len(images)), replace=False))
         x = torch.from_numpy(np.asarray(images[idx], np.float32))
         target = old(x)
-        norm = stem[-1]
+        norm = trained[-1]
         norm.weight.copy_(target.std(dim=(0, 2, 3)).clamp_min(1e-3))
         norm.bias.copy_(target.mean(dim=(0, 2, 3)))
         if log is not None:
-            log.append((0, *_errors(stem(x), target)))
+            log.append((0, *_errors(trained(x), target)))
     bar = None
     if progress:
         from tqdm import tqdm
@@ -111,7 +111,7 @@ def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, 
             x = x.flip(-1)
         with torch.no_grad():
             target = old(x)
-        out = stem(x)
+        out = trained(x)
         loss = torch.mean((out - target) ** 2)
         opt.zero_grad(set_to_none=True)
         loss.backward()
