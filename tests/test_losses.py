@@ -685,3 +685,58 @@ def test_batch_negatives_contrast_every_keypoint_of_the_batch():
     assert cfg.descriptor_negatives == "batch"
     with pytest.raises(ValueError, match="descriptor_negatives"):
         DistillLossConfig(descriptor_negatives="batch")
+
+
+def _field(b: int, d: int, h: int, w: int) -> torch.Tensor:
+    """A smooth unit descriptor field of the normalised image coordinates (the same function at any size)."""
+    ys = (torch.arange(h, dtype=torch.float64) + 0.5) / h
+    xs = (torch.arange(w, dtype=torch.float64) + 0.5) / w
+    y, x = torch.meshgrid(ys, xs, indexing="ij")
+    f = torch.stack([torch.cos(math.pi * (k % 3 + 1) * (x if k % 2 else y) / 2 + k) for k in range(d)])
+    return F.normalize(f.float(), dim=0).expand(b, d, h, w).contiguous()
+
+
+def test_scale_view_reads_the_teachers_peaks_where_the_resized_image_has_them():
+    """peak_grid is size-free: a field of the normalised coordinates sampled at the peaks on a 4x coarser
+    copy gives the values at the peaks of the full map; the view terms then equal the main ones for the
+    unscaled view, are lower for a view that follows the image than for a shuffled one, and carry gradients."""
+    from astrofeat.losses import DistillLossConfig
+    from astrofeat.losses.distill import sample_at_peaks, teacher_cell_targets
+
+    g = torch.Generator().manual_seed(11)
+    index = torch.randint(0, 64, (1, 1, 8, 8), generator=g)
+    fine, coarse = _field(1, 16, 64, 64), _field(1, 16, 16, 16)  # stride-1 and stride-4 maps of one image
+    at_fine = sample_at_peaks(fine, index, 8)
+    at_coarse = sample_at_peaks(coarse, index, 8)
+    # (the clamped border cells beyond the outermost coarse pixel centres differ a little more)
+    assert (at_fine * at_coarse).sum(1).min() > 0.995 and (at_fine * at_coarse).sum(1).mean() > 0.9995
+    off = sample_at_peaks(torch.roll(coarse, shifts=1, dims=3), index, 8)  # one coarse pixel off
+    assert (at_fine * off).sum(1).mean() < 0.995
+
+    teacher = _teacher(2, 16, 64, 64, 12)
+    teacher["des"] = _field(2, 16, 64, 64)
+    teacher["det"] = (teacher["det"] > 0.8).float() * 0.95
+    targets = teacher_cell_targets(teacher, 8)
+    cfg = DistillLossConfig(detection_target="cell", descriptor_target="peak", descriptor_sampling="bilinear",
+                            descriptor_cells="held", descriptor_loss="infonce", presence="logodds", location="odds",
+                            scale_views=0.5)
+    loss = DistillLoss(cfg)
+    det = torch.rand(2, 1, 64, 64, generator=g)
+    student = dict(des=F.interpolate(_field(2, 16, 64, 64), size=(8, 8), mode="area"), det=det)
+    _, plain = loss(student, targets)
+    assert "view_descriptor" not in plain
+    _, same = loss(student, targets, view=student)
+    assert same["view_descriptor"] == pytest.approx(plain["descriptor"], rel=1e-5)
+    half = dict(des=F.normalize(F.interpolate(_field(2, 16, 64, 64), size=(4, 4), mode="area"), dim=1),
+                det=F.interpolate(det, size=(32, 32), mode="bilinear", align_corners=False).requires_grad_())
+    half["des"].requires_grad_()
+    total, follows = loss(student, targets, view=half)
+    rolled = dict(des=torch.roll(half["des"].detach(), shifts=(2, 2), dims=(2, 3)), det=half["det"].detach())
+    _, shuffled = loss(student, targets, view=rolled)
+    assert follows["view_descriptor"] < shuffled["view_descriptor"]
+    assert follows["total"] > plain["total"]
+    total.backward()
+    assert half["des"].grad.abs().sum() > 0 and half["det"].grad.abs().sum() > 0
+    for bad in (dict(scale_views=1.5), dict(scale_views=0.5), dict(scale_views=-0.1)):
+        with pytest.raises(ValueError, match="scale_views"):
+            DistillLossConfig(**bad)

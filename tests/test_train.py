@@ -209,6 +209,23 @@ def test_twenty_steps_of_every_model(rendered, teacher, tmp_path, model, loss):
     assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "best" / "model.json").is_file()
 
 
+def test_learning_rate_schedules():
+    from astrofeat.train.config import TrainConfig, TrainSection, learning_rate
+
+    const = TrainSection(steps=100, lr=1e-3)
+    assert [learning_rate(const, s) for s in (0, 50, 99)] == [1e-3] * 3
+    cos = TrainSection(steps=100, lr=1e-3, lr_schedule="cosine", lr_final=1e-5, warmup=10)
+    rates = [learning_rate(cos, s) for s in range(100)]
+    assert rates[0] == pytest.approx(1e-3 / 11) and rates[9] == pytest.approx(1e-3 * 10 / 11)
+    assert rates[10] == pytest.approx(1e-3)
+    assert rates[55] == pytest.approx(1e-5 + (1e-3 - 1e-5) * 0.5)  # half way through the cosine
+    assert all(a >= b for a, b in zip(rates[10:], rates[11:])) and rates[-1] > 1e-5
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(train=TrainSection(lr_schedule="step")).check()
+    with pytest.raises(ValueError, match="lr_final"):
+        TrainConfig(train=TrainSection(lr_final=1.0)).check()
+
+
 class _Killed(Exception):
     pass
 
@@ -217,6 +234,8 @@ class _Killed(Exception):
 def test_resuming_a_killed_run_gives_the_same_weights(tiny, teacher, tmp_path, model, loss):
     kw = {"teacher": teacher} if loss == "distill" else {"narrow": True}
     kw["train.checkpoint_every"] = 10
+    if loss == "distill":  # the cosine schedule with warm-up resumes on the same curve
+        kw.update({"train.lr_schedule": "cosine", "train.warmup": 3, "train.lr_final": 1e-5})
     Trainer(config(tiny, model, loss, **kw), tmp_path / "straight").fit()
 
     def kill(step, terms):
@@ -235,6 +254,9 @@ def test_resuming_a_killed_run_gives_the_same_weights(tiny, teacher, tmp_path, m
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6)
     steps = [int(r["step"]) for r in csv.DictReader(open(tmp_path / "killed" / "train.csv"))]
     assert steps == list(range(1, 21)), "the lost steps' log rows are replaced"
+    if loss == "distill":
+        lrs = [float(r["lr"]) for r in csv.DictReader(open(tmp_path / "killed" / "train.csv"))]
+        assert lrs[0] < lrs[2] and lrs[3] > lrs[10] > lrs[-1] > 1e-5, lrs
     sa = load_file(tmp_path / "straight" / "last" / "trainer_state.safetensors")
     sb = load_file(tmp_path / "killed" / "last" / "trainer_state.safetensors")
     for k in sa:
@@ -523,6 +545,20 @@ def test_teacher_bank_holds_the_teachers_targets_resumes_and_trains(tiny, teache
     assert trainer.step == 4 and all(calls)  # the teacher ran for validation only, never in a step
     log = (tmp_path / "run" / "train.csv").read_text().splitlines()
     assert len(log) == 5 and all(math.isfinite(float(r.split(",")[1])) for r in log[1:])
+    # scale views: a second student forward per step on the crop resized by s in [0.5, 1]
+    scaled_cfg = config(tiny, "lafe", "distill", steps=10, teacher=teacher, **CELL_LOSS,
+                        **{"distill.bank": str(full), "train.val_every": 100, "loss.config.scale_views": 0.5,
+                           "loss.config.presence": "logodds"})
+    scaled = Trainer(scaled_cfg, tmp_path / "scaled")
+    sizes = []
+    scaled.model.register_forward_hook(lambda m, inp, out: sizes.append(tuple(inp[0].shape[-2:])))
+    batches = iter(scaled._loader())
+    for _ in range(3):
+        terms = scaled.train_step(next(batches))
+        scaled.step += 1
+    assert sizes[0::2] == [(64, 64)] * 3 and all(32 <= h <= 64 and h % 8 == 0 and h == w for h, w in sizes[1::2])
+    assert math.isfinite(terms["view_descriptor"]) and math.isfinite(terms["view_detection"])
+    assert "view_descriptor" not in list(csv.DictReader(open(tmp_path / "run" / "train.csv")))[0]
 
     other = config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS,
                    **{"distill.bank": str(full), "data.crop": 56})

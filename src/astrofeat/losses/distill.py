@@ -61,6 +61,20 @@ which asks what nearest-neighbour matching needs (the student's descriptor neare
 descriptor than any other keypoint's) rather than an exact copy of a 128-d field the stride-8 student
 cannot reproduce.
 
+Scale views (``scale_views > 0``; not in the paper; issue 14: on the held-out same-Sun pairs the student
+scored ~0 on every pair whose camera distance changes by ~45 %, where RootSIFT keeps 30-50 %): the
+trainer also runs the student on its image resized by a factor ``s`` drawn uniformly in
+``[scale_views, 1]`` and the loss asks the same of that view at the teacher's peaks ``p*_c`` moved
+with the image (same normalised coordinates):
+
+    L_scale = InfoNCE( δ_view(s p*_c), δ_t(c) )  +  mean_cells ( clip(log s_view(s p*_c)) - clip(log s_t(c)) )²
+
+the student's descriptor of the rescaled view against the teacher's of the original (the contrast of
+``descriptor_loss="infonce"``), and the log-odds of the view's detection map, max-pooled over 3x3
+pixels (a peak one pixel off after resampling still counts), against the teacher's cell maxima:
+the rescaled image should fire where the original's keypoints went and describe them as at the
+original scale. Both terms carry eq. 13's learned weights, times ``scale_weight``.
+
 ``w1`` and ``w2`` are ``nn.Parameter`` scalars (initialised to 0, as the paper's multitask
 weights); pass this module's parameters to the optimiser together with the student's. The teacher
 outputs are detached. The student's dense descriptors must be unit vectors (the model's ``des``);
@@ -106,6 +120,11 @@ class DistillLossConfig:
     # scores K) or 'odds' (share of the odds K / (1 - K))
     presence: str = "bce"
     location: str = "score"
+    # a second, rescaled view of the student's image (module docstring, "Scale views"): its smallest scale
+    # (the view's side is s times the crop's, s uniform in [scale_views, 1]; 0 = no second view) and the
+    # weight of its two terms
+    scale_views: float = 0.0
+    scale_weight: float = 1.0
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple[str, ...]) -> None:
@@ -132,6 +151,13 @@ class DistillLossConfig:
                              "contrast is between keypoint cells)")
         if not self.temperature > 0:
             raise ValueError(f"loss.config.temperature must be > 0, got {self.temperature}")
+        if not (self.scale_views == 0.0 or 0.0 < self.scale_views <= 1.0) or self.scale_weight < 0:
+            raise ValueError(f"loss.config.scale_views must be 0 (off) or in (0, 1] and scale_weight >= 0, got "
+                             f"{self.scale_views}, {self.scale_weight}")
+        if self.scale_views and (self.detection_target, self.descriptor_sampling, self.descriptor_loss) != (
+                "cell", "bilinear", "infonce"):
+            raise ValueError("loss.config.scale_views needs detection_target='cell', descriptor_sampling='bilinear' "
+                             "and descriptor_loss='infonce' (its terms read the teacher's cell peaks)")
 
 
 def pool_teacher_descriptors(des_t: Tensor, size: tuple[int, int]) -> Tensor:
@@ -171,21 +197,30 @@ def gather_at_peaks(des_t: Tensor, index: Tensor, cell: int) -> Tensor:
     return F.normalize(loss_dtype(picked), dim=1)
 
 
+def peak_grid(index: Tensor, cell: int) -> Tensor:
+    """``grid_sample`` coordinates ``(B, h, w, 2)`` of each cell's peak ``index (B, 1, h, w)`` (pixel
+    ``(cell r + k // cell, cell c + k % cell)`` of the ``cell h x cell w`` image), normalised to [-1, 1]
+    with ``align_corners=False``: pixel ``x`` sits at ``2 (x + 0.5) / (cell w) - 1``, so the same grid
+    finds the same point in a resized copy of the image, at any size."""
+    b, _, h, w = index.shape
+    rows = torch.arange(h, device=index.device).view(1, h, 1) * cell + torch.div(index[:, 0], cell, rounding_mode="floor")
+    cols = torch.arange(w, device=index.device).view(1, 1, w) * cell + index[:, 0] % cell
+    gx = (cols.to(torch.float32) + 0.5) / (w * cell) * 2.0 - 1.0
+    gy = (rows.to(torch.float32) + 0.5) / (h * cell) * 2.0 - 1.0
+    return torch.stack([gx, gy], dim=-1)
+
+
 def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int) -> Tensor:
-    """The student's coarse descriptors ``des_s (B, D, h, w)`` read bilinearly at each cell's peak
-    ``index (B, 1, h, w)`` (pixel ``(cell r + k // cell, cell c + k % cell)``), unit length ``(B, D, h, w)``.
+    """The student's coarse descriptors ``des_s (B, D, h', w')`` read bilinearly at each cell's peak
+    ``index (B, 1, h, w)`` (:func:`peak_grid`; ``h', w' = h, w`` for the student's own image, other
+    sizes for a resized copy), unit length ``(B, D, h, w)``.
 
     Same convention as extraction (:func:`astrofeat.extract.detect.bilinear_cells`): cell ``k`` is centred
     on pixel ``s k + (s - 1) / 2``; ``grid_sample`` with ``align_corners=False`` and border padding maps
     pixel ``x`` of the ``s w``-wide input to map coordinate ``(x + 0.5) / s - 0.5``, clipped at the edges.
     """
-    b, _, h, w = des_s.shape
-    rows = torch.arange(h, device=des_s.device).view(1, h, 1) * cell + torch.div(index[:, 0], cell, rounding_mode="floor")
-    cols = torch.arange(w, device=des_s.device).view(1, 1, w) * cell + index[:, 0] % cell
-    gx = (cols.to(torch.float32) + 0.5) / (w * cell) * 2.0 - 1.0
-    gy = (rows.to(torch.float32) + 0.5) / (h * cell) * 2.0 - 1.0
-    grid = torch.stack([gx, gy], dim=-1)  # (B, h, w, 2)
-    out = F.grid_sample(loss_dtype(des_s), grid, mode="bilinear", padding_mode="border", align_corners=False)
+    out = F.grid_sample(loss_dtype(des_s), peak_grid(index, cell), mode="bilinear", padding_mode="border",
+                        align_corners=False)
     return F.normalize(out, dim=1)
 
 
@@ -262,8 +297,8 @@ class DistillLoss(nn.Module):
         self.w1 = nn.Parameter(torch.tensor(float(self.config.w1_init)))
         self.w2 = nn.Parameter(torch.tensor(float(self.config.w2_init)))
 
-    def forward(self, student: Mapping[str, Tensor], teacher: Mapping[str, Tensor], step: int | None = None
-                ) -> tuple[Tensor, dict[str, float]]:
+    def forward(self, student: Mapping[str, Tensor], teacher: Mapping[str, Tensor], step: int | None = None,
+                view: Mapping[str, Tensor] | None = None) -> tuple[Tensor, dict[str, float]]:
         """Total loss (scalar tensor) and its terms (floats, for logging).
 
         Args:
@@ -272,6 +307,7 @@ class DistillLoss(nn.Module):
                 detection target with the peak descriptor target, the teacher's
                 :func:`teacher_cell_targets` (``cell_max``, ``cell_index``, ``cell_des``: a teacher bank).
             step: training step; eq. 13 has no schedule, it is accepted for the trainer's common call.
+            view: with ``scale_views``, the student's outputs ``des``, ``det`` on its image resized (any size).
 
         Terms: ``total``, ``descriptor`` (mean squared L2 distance per cell, in [0, 4]),
         ``detection`` (mean BCE per pixel), ``w1``, ``w2``.
@@ -285,6 +321,11 @@ class DistillLoss(nn.Module):
             descriptor, detection = self._terms(des_s, det_s, *targets)
             w1, w2 = loss_dtype(self.w1), loss_dtype(self.w2)
             total = torch.exp(-w1) * descriptor + 2.0 * torch.exp(-w2) * detection + w1 + w2
+            extra = {}
+            if self.config.scale_views and view is not None:
+                view_des, view_det = self._view_terms(view, *targets)
+                total = total + self.config.scale_weight * (torch.exp(-w1) * view_des + 2.0 * torch.exp(-w2) * view_det)
+                extra = {"view_descriptor": float(view_des.detach()), "view_detection": float(view_det.detach())}
 
         terms = {
             "total": float(total.detach()),
@@ -292,8 +333,22 @@ class DistillLoss(nn.Module):
             "detection": float(detection.detach()),
             "w1": float(self.w1.detach()),
             "w2": float(self.w2.detach()),
+            **extra,
         }
         return total, terms
+
+    def _view_terms(self, view: Mapping[str, Tensor], target_det, target_des, t_max, t_idx, held, cell
+                    ) -> tuple[Tensor, Tensor]:
+        """``L_scale``'s descriptor and detection terms on the rescaled view (module docstring)."""
+        des_v, det_v = unpack_output(view, "view", ("des", "det"))
+        grid = peak_grid(t_idx, cell)
+        at = F.grid_sample(loss_dtype(des_v), grid, mode="bilinear", padding_mode="border", align_corners=False)
+        descriptor = infonce_per_image(F.normalize(at, dim=1), target_des, held, self.config.temperature)
+        near = F.max_pool2d(loss_dtype(det_v), 3, stride=1, padding=1)
+        k = F.grid_sample(near, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        clip = (LOGODDS_MIN, LOGODDS_MAX)
+        detection = (log_odds(k).clamp(*clip) - log_odds(t_max).clamp(*clip)).pow(2).mean()
+        return descriptor, detection
 
     def _targets(self, des_s: Tensor, det_s: Tensor, teacher: Mapping[str, Tensor]) -> tuple:
         """``(target_det, target_des, t_max, t_idx, held, cell)`` from the teacher's maps (the cell

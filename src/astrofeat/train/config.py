@@ -7,6 +7,7 @@ run is built, so they are strict too. Paper values (sec. V-A, Tables 4-6) are in
 from __future__ import annotations
 
 import inspect
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, List, Optional, Sequence
@@ -42,12 +43,14 @@ def build_loss(cfg: "TrainConfig"):
     return cls(loss_cfg) if inspect.signature(cls).parameters else cls()
 
 
-def call_loss(loss, *outputs, step: int, generator=None):
-    """``loss(*outputs[, step][, generator=])`` with the arguments its ``forward`` takes: the HAFE
-    losses take ``(out1, out2, aflow, step, generator)``, eq. 13 ``(student, teacher)``."""
+def call_loss(loss, *outputs, step: int, generator=None, **extra):
+    """``loss(*outputs[, step][, generator=][, **extra])`` with the arguments its ``forward`` takes: the
+    HAFE losses take ``(out1, out2, aflow, step, generator)``, eq. 13 ``(student, teacher, step, view)``."""
     params = inspect.signature(loss.forward).parameters
     args = list(outputs) + ([step] if "step" in params else [])
-    return loss(*args, **({"generator": generator} if "generator" in params and generator is not None else {}))
+    kw = {"generator": generator} if "generator" in params and generator is not None else {}
+    kw.update({k: v for k, v in extra.items() if k in params and v is not None})
+    return loss(*args, **kw)
 
 
 @dataclass
@@ -95,6 +98,9 @@ class DataSection:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
 @dataclass
 class TrainSection:
     """Optimiser and step budget (sec. V-A: Adam, lr 1e-3; batch 8 x 224^2 HAFE, 32 x 448^2 LAFE).
@@ -106,6 +112,9 @@ class TrainSection:
     synthetic world: norm 8e4 where 0.2-1.5 is usual) fills Adam's second moment for hundreds of
     steps and destroyed the run, which the non-finite guard cannot see. init: a checkpoint whose
     weights start the network (a fresh optimiser; empty = the architecture's initialisation).
+    lr_schedule: 'constant' (lr every step) or 'cosine' (lr decays to lr_final along half a cosine
+    over the run's steps); warmup: steps of linear rise from 0 first. The rate is a function of the
+    step alone (``learning_rate``), so a resumed run continues the same curve exactly.
     """
 
     steps: int = 24000
@@ -119,6 +128,21 @@ class TrainSection:
     max_nonfinite: int = 50
     grad_clip: float = 0.0
     init: str = ""
+    lr_schedule: str = "constant"
+    lr_final: float = 0.0
+    warmup: int = 0
+
+
+def learning_rate(t: TrainSection, step: int) -> float:
+    """Learning rate of the update that follows ``step`` completed steps (0-based): a linear warm-up
+    over ``t.warmup`` steps, then ``t.lr`` (constant) or lr_final + (lr - lr_final) (1 + cos(pi u)) / 2
+    with u the share of the post-warm-up steps done (cosine)."""
+    if step < t.warmup:
+        return t.lr * (step + 1) / (t.warmup + 1)
+    if t.lr_schedule == "constant":
+        return t.lr
+    u = min(1.0, (step - t.warmup) / max(1, t.steps - t.warmup))
+    return t.lr_final + (t.lr - t.lr_final) * 0.5 * (1.0 + math.cos(math.pi * u))
 
 
 @dataclass
@@ -170,6 +194,11 @@ class TrainConfig:
                 raise ValueError(f"train.{k}: must be >= 1, got {getattr(o, k)}")
         if o.lr <= 0 or o.weight_decay < 0:
             raise ValueError(f"train: lr must be > 0 and weight_decay >= 0, got {o.lr}, {o.weight_decay}")
+        if o.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"train.lr_schedule: {o.lr_schedule!r} is not one of {LR_SCHEDULES}")
+        if not 0 <= o.lr_final <= o.lr or o.warmup < 0 or o.warmup >= o.steps:
+            raise ValueError(f"train: need 0 <= lr_final <= lr and 0 <= warmup < steps, got lr_final "
+                             f"{o.lr_final}, lr {o.lr}, warmup {o.warmup}, steps {o.steps}")
         if o.grad_clip < 0:
             raise ValueError(f"train.grad_clip: must be >= 0 (0 = off), got {o.grad_clip}")
         # YAML 1.1 reads a bare on/off as a boolean, which reaches this str field as "True"/"False"

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from astrofeat.config import save_config, to_dict
@@ -39,7 +40,7 @@ from astrofeat.data.torch_datasets import (PairTrainingSet, PairValidationSet, S
 from astrofeat.io import atomic_write_text
 from astrofeat.stop import StopFlag
 from astrofeat.losses.distill import CELL_TARGET_KEYS
-from astrofeat.train.config import TrainConfig, build_loss, call_loss
+from astrofeat.train.config import TrainConfig, build_loss, call_loss, learning_rate
 from astrofeat.train.logs import CsvLog, summary_writer
 from astrofeat.train.runtime import hardware_description, step_seed, use_bf16
 from astrofeat.train.state import STATE_FILE, check_resumable, load_trainer_state, save_trainer_state
@@ -289,7 +290,22 @@ class Trainer:
                 t_out = self.teacher(self._prepare(batch["teacher"]))
         with self._autocast():
             s_out = self.net(self._prepare(batch["student"]))
-        return call_loss(self.loss, s_out, t_out, step=t)
+        return call_loss(self.loss, s_out, t_out, step=t, view=self._scale_view(batch["student"]))
+
+    def _scale_view(self, image: torch.Tensor) -> dict | None:
+        """The student's outputs on its images resized by s ~ U[scale_views, 1] (one s per step, from the
+        step's seeded generator; sides rounded to the network's size multiple), or None when off."""
+        low = float(getattr(self.loss.config, "scale_views", 0.0) or 0.0)
+        if not low:
+            return None
+        s = low + (1.0 - low) * float(torch.rand((), generator=self.generator))
+        m = int(getattr(self.model, "size_multiple", 8))
+        h, w = image.shape[-2:]
+        size = (max(2 * m, round(h * s / m) * m), max(2 * m, round(w * s / m) * m))
+        view = image if size == (h, w) else F.interpolate(image, size=size, mode="bilinear", antialias=True,
+                                                          align_corners=False)
+        with self._autocast():
+            return self.net(self._prepare(view))
 
     def _all_finite(self, flag: bool) -> bool:
         if self.world_size == 1:
@@ -328,14 +344,17 @@ class Trainer:
             grad_norm = float(torch.nn.utils.clip_grad_norm_(params, clip)) if params else 0.0  # norm before clipping
             finite = finite and math.isfinite(grad_norm)
         finite = self._all_finite(finite)
+        lr = learning_rate(self.cfg.train, self.step)
         if finite:
             self._sync_loss_grads()
+            for g in self.optimizer.param_groups:
+                g["lr"] = lr
             self.optimizer.step()
         else:
             self.optimizer.zero_grad(set_to_none=True)
             self.skipped += 1
         terms = {"loss": float(total.detach()), **{k: float(v) for k, v in terms.items()},
-                 "grad_norm": grad_norm, "skipped": 0 if finite else 1}
+                 "grad_norm": grad_norm, "lr": lr, "skipped": 0 if finite else 1}
         return terms
 
     # ------------------------------------------------------------------ validation
