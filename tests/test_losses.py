@@ -735,6 +735,9 @@ def test_scale_view_reads_the_teachers_peaks_where_the_resized_image_has_them():
     _, shuffled = loss(student, targets, view=rolled)
     assert follows["view_descriptor"] < shuffled["view_descriptor"]
     assert follows["total"] > plain["total"]
+    import dataclasses
+    _, no_det = DistillLoss(dataclasses.replace(cfg, scale_detection=False))(student, targets, view=rolled)
+    assert no_det["view_detection"] == pytest.approx(shuffled["view_detection"]) and no_det["total"] < shuffled["total"]
     total.backward()
     assert half["des"].grad.abs().sum() > 0 and half["det"].grad.abs().sum() > 0
     for bad in (dict(scale_views=1.5), dict(scale_views=0.5), dict(scale_views=-0.1)):

@@ -209,6 +209,22 @@ def test_twenty_steps_of_every_model(rendered, teacher, tmp_path, model, loss):
     assert (tmp_path / "run" / "config.yaml").is_file() and (tmp_path / "run" / "best" / "model.json").is_file()
 
 
+def test_frozen_norm_statistics_normalise_by_the_batch_and_keep_the_running_statistics():
+    from astrofeat.train.loop import frozen_norm_statistics
+
+    net = torch.nn.Sequential(torch.nn.Conv2d(1, 4, 3), torch.nn.BatchNorm2d(4)).train()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    x = torch.randn(2, 1, 8, 8) * 5 + 3
+    with frozen_norm_statistics(net):
+        y = net(x)
+    assert y.mean(dim=(0, 2, 3)).abs().max() < 1e-5  # normalised with the batch's statistics
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    assert net[1].momentum == 0.1
+    net(x)
+    assert not torch.equal(net[1].running_mean, before["1.running_mean"])
+
+
 def test_learning_rate_schedules():
     from astrofeat.train.config import TrainConfig, TrainSection, learning_rate
 

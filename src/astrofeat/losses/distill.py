@@ -73,7 +73,9 @@ the student's descriptor of the rescaled view against the teacher's of the origi
 ``descriptor_loss="infonce"``), and the log-odds of the view's detection map, max-pooled over 3x3
 pixels (a peak one pixel off after resampling still counts), against the teacher's cell maxima:
 the rescaled image should fire where the original's keypoints went and describe them as at the
-original scale. Both terms carry eq. 13's learned weights, times ``scale_weight``.
+original scale. Both terms carry eq. 13's learned weights, times ``scale_weight``; ``scale_detection=False``
+keeps the descriptor term alone (the view's detection term is still logged). The trainer runs the view
+with the normalisation layers' running statistics frozen, so evaluation normalises as for the main view.
 
 ``w1`` and ``w2`` are ``nn.Parameter`` scalars (initialised to 0, as the paper's multitask
 weights); pass this module's parameters to the optimiser together with the student's. The teacher
@@ -125,6 +127,7 @@ class DistillLossConfig:
     # weight of its two terms
     scale_views: float = 0.0
     scale_weight: float = 1.0
+    scale_detection: bool = True  # the view's detection term (False: its descriptor term alone)
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple[str, ...]) -> None:
@@ -324,7 +327,10 @@ class DistillLoss(nn.Module):
             extra = {}
             if self.config.scale_views and view is not None:
                 view_des, view_det = self._view_terms(view, *targets)
-                total = total + self.config.scale_weight * (torch.exp(-w1) * view_des + 2.0 * torch.exp(-w2) * view_det)
+                view_total = torch.exp(-w1) * view_des
+                if self.config.scale_detection:
+                    view_total = view_total + 2.0 * torch.exp(-w2) * view_det
+                total = total + self.config.scale_weight * view_total
                 extra = {"view_descriptor": float(view_des.detach()), "view_detection": float(view_det.detach())}
 
         terms = {

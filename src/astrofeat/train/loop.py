@@ -304,7 +304,7 @@ class Trainer:
         size = (max(2 * m, round(h * s / m) * m), max(2 * m, round(w * s / m) * m))
         view = image if size == (h, w) else F.interpolate(image, size=size, mode="bilinear", antialias=True,
                                                           align_corners=False)
-        with self._autocast():
+        with self._autocast(), frozen_norm_statistics(self.model):
             return self.net(self._prepare(view))
 
     def _all_finite(self, flag: bool) -> bool:
@@ -486,6 +486,26 @@ class Trainer:
             import torch.distributed as dist
 
             dist.barrier()
+
+
+@contextlib.contextmanager
+def frozen_norm_statistics(model: torch.nn.Module):
+    """Batch norm layers normalise with the batch's statistics (train mode) but leave their running
+    statistics alone: a second view of other statistics (a resized image) must not move what evaluation
+    normalises with (a scale-view run that let them move fell from 13.6 to 9.8 % validation M-Score in
+    750 steps)."""
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    saved = [(m.momentum, m.num_batches_tracked.clone() if m.num_batches_tracked is not None else None)
+             for m in norms]
+    for m in norms:
+        m.momentum = 0.0
+    try:
+        yield
+    finally:
+        for m, (momentum, tracked) in zip(norms, saved):
+            m.momentum = momentum
+            if tracked is not None:
+                m.num_batches_tracked.copy_(tracked)
 
 
 def train(cfg: TrainConfig, out: str | Path, resume: bool = False, until: int | None = None, **callbacks) -> dict:
