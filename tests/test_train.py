@@ -697,3 +697,23 @@ def test_head_kernel1_sums_the_depthwise_taps():
     torch.testing.assert_close(b[..., 12:20, 12:20], a[..., 12:20, 12:20], atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="k x k"):
         tool.kernel1_model(new)
+
+
+def test_scale_match_tool_scores_a_resized_copy():
+    """tools/scale_match.py: at scale 1 every RootSIFT feature matches itself; at 0.5 fewer do, and the
+    matches it counts correct lie within 5 px once mapped back to the full image."""
+    import importlib.util
+
+    import astrofeat
+    from astrofeat.io import read_image
+
+    spec = importlib.util.spec_from_file_location("scale_match", Path(__file__).parents[1] / "tools" / "scale_match.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    moon = Path(astrofeat.__file__).parent / "resources" / "moon.png"
+    image = read_image(moon).astype(np.float32)[:256, :256] / 255.0
+    ex = astrofeat.extractor("rootsift", pyramid=False)
+    same, rep_same = tool.scale_scores(ex, [image], 1.0)
+    half, rep_half = tool.scale_scores(ex, [image], 0.5)
+    assert same == pytest.approx(1.0) and rep_same == pytest.approx(1.0)
+    assert 0.0 < half < same and 0.0 < rep_half < 1.0
