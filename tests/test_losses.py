@@ -738,8 +738,16 @@ def test_scale_view_reads_the_teachers_peaks_where_the_resized_image_has_them():
     import dataclasses
     _, no_det = DistillLoss(dataclasses.replace(cfg, scale_detection=False))(student, targets, view=rolled)
     assert no_det["view_detection"] == pytest.approx(shuffled["view_detection"]) and no_det["total"] < shuffled["total"]
+    # against the student's own descriptors: an unscaled view that is the student itself is the contrast's floor
+    own = DistillLoss(dataclasses.replace(cfg, scale_target="student"))
+    _, same_own = own(student, targets, view=student)
+    _, rolled_own = own(student, targets, view=rolled)
+    assert same_own["view_descriptor"] < rolled_own["view_descriptor"]
+    assert same_own["view_descriptor"] != pytest.approx(same["view_descriptor"])
     total.backward()
     assert half["des"].grad.abs().sum() > 0 and half["det"].grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="scale_target"):
+        DistillLossConfig(scale_target="other")
     for bad in (dict(scale_views=1.5), dict(scale_views=0.5), dict(scale_views=-0.1)):
         with pytest.raises(ValueError, match="scale_views"):
             DistillLossConfig(**bad)

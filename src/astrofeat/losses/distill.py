@@ -74,7 +74,9 @@ the student's descriptor of the rescaled view against the teacher's of the origi
 pixels (a peak one pixel off after resampling still counts), against the teacher's cell maxima:
 the rescaled image should fire where the original's keypoints went and describe them as at the
 original scale. Both terms carry eq. 13's learned weights, times ``scale_weight``; ``scale_detection=False``
-keeps the descriptor term alone (the view's detection term is still logged). The trainer runs the view
+keeps the descriptor term alone (the view's detection term is still logged); ``scale_target="student"``
+contrasts the view's descriptors with the student's own at the same peaks of the original (detached)
+instead of the teacher's, which is what matching across scales compares. The trainer runs the view
 with the normalisation layers' running statistics frozen, so evaluation normalises as for the main view.
 
 ``w1`` and ``w2`` are ``nn.Parameter`` scalars (initialised to 0, as the paper's multitask
@@ -128,6 +130,9 @@ class DistillLossConfig:
     scale_views: float = 0.0
     scale_weight: float = 1.0
     scale_detection: bool = True  # the view's detection term (False: its descriptor term alone)
+    # what the view's descriptors are contrasted with: the teacher's descriptors ('teacher') or the student's
+    # own on the original (detached, 'student': matching compares the student with itself across scales)
+    scale_target: str = "teacher"
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple[str, ...]) -> None:
@@ -142,6 +147,7 @@ class DistillLossConfig:
         one_of("descriptor_negatives", ("image", "batch"))
         one_of("presence", ("bce", "logodds"))
         one_of("location", ("score", "odds"))
+        one_of("scale_target", ("teacher", "student"))
         if (self.presence, self.location) != ("bce", "score") and self.detection_target != "cell":
             raise ValueError("loss.config.presence and loss.config.location apply to detection_target='cell' only")
         if self.descriptor_negatives != "image" and self.descriptor_loss != "infonce":
@@ -326,7 +332,11 @@ class DistillLoss(nn.Module):
             total = torch.exp(-w1) * descriptor + 2.0 * torch.exp(-w2) * detection + w1 + w2
             extra = {}
             if self.config.scale_views and view is not None:
-                view_des, view_det = self._view_terms(view, *targets)
+                view_targets = targets
+                if self.config.scale_target == "student":
+                    own = sample_at_peaks(des_s, targets[3], targets[5]).detach()
+                    view_targets = (targets[0], own, *targets[2:])
+                view_des, view_det = self._view_terms(view, *view_targets)
                 view_total = torch.exp(-w1) * view_des
                 if self.config.scale_detection:
                     view_total = view_total + 2.0 * torch.exp(-w2) * view_det
