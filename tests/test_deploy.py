@@ -420,7 +420,7 @@ def test_sparse_descriptor_head_gives_the_dense_graphs_features(lafe) -> None:
             np.testing.assert_array_equal(fa.scales, fb.scales)
             assert float(np.abs(fa.descriptors - fb.descriptors).max()) < 1e-5
     maps = head.detection_maps(resize_image(_image(96, 128, 1), 128, 96))
-    assert set(maps) == {"det", "qlt", "feat"} and maps["feat"].shape[:2] == (12, 16)  # channels last
+    assert set(maps) == {"det", "qlt", "feat"} and maps["feat"].shape[1:] == (12, 16)
 
 
 @pytest.mark.parametrize("overrides", [["stem=s4", "det_head=girb"], ["stem=s4dw"], ["stem=s4dw", "desc_kernel=1"],

@@ -8,14 +8,11 @@ exported graph by its pattern and returns
 
 - the **detection graph**: the same graph up to ``det``, ``qlt`` and the head's input feature map
   (an exact sub-graph, so ``det`` and ``qlt`` are computed by the same nodes);
-- the head's operations on a list of cells, in three parts: the **expand graph** (the 1x1 expansion and
-  its activation on the cells the depthwise kernels reach, as one matrix product, plus a zero row for
-  taps outside the map, as the dense graph's zero padding); the depthwise filter, one gather and
-  multiply-add per tap (:func:`depthwise_cells`, numpy: ~2x faster than the same operations as ONNX
-  nodes, whose broadcasting multiply and adds each stream the (K, E) block through memory); the
-  **cell graph**: the second activation, project and the final conv (one product: both are linear),
-  the same normalisation ``x / max(||x||, eps)``, then the bilinear blend of each keypoint's four cells
-  and its normalisation (:func:`~astrofeat.extract.detect.sample_descriptors`' arithmetic in float32).
+- the **cell graph**: the head's operations on a list of cells, as matrix products: expand on the cells
+  the depthwise kernels reach, the depthwise filter as one gather and multiply per tap (zero outside the
+  map, as the dense graph's zero padding), project and the final conv (one product: both are linear), the
+  same normalisation ``x / max(||x||, eps)``; then the bilinear blend of each keypoint's four cells and its
+  normalisation (:func:`~astrofeat.extract.detect.sample_descriptors`' arithmetic in float32).
 
 The descriptors equal the dense map's at those cells to float32 rounding (different summation
 order). A graph whose head does not match the pattern (squeeze-excitation in the head, a residual,
@@ -36,13 +33,10 @@ ACTIVATIONS = ("HardSwish", "Relu", "Clip", "LeakyRelu", "HardSigmoid", "Sigmoid
 class HeadGraphs:
     """The two graphs (serialised ONNX models) and the facts the extractor needs."""
 
-    detection: bytes  # image -> det, qlt, feat_hwc (1, h, w, C)
-    expand: bytes  # feat_cells (U, C) -> e_pad (U + 1, E), its last row zero
-    cells: bytes  # d_lin (K, E), corners (4, n), weights (4, n, 1) -> desc (n, D)
+    detection: bytes  # image -> det, qlt, feat
+    cells: bytes  # feat_cells (U, C), taps (k*k, K), corners (4, n), weights (4, n, 1) -> desc (n, D)
     feature: str  # name of the head's input in the detection graph
     kernel: int  # depthwise kernel side k (odd)
-    depthwise: np.ndarray  # (k*k, E) float32: tap j = (dy, dx) row-major
-    depthwise_bias: np.ndarray  # (E,) float32
 
 
 def _attrs(node) -> dict:
@@ -107,12 +101,9 @@ def split_descriptor_head(model) -> HeadGraphs | None:
     feature = expand[0].input[0]
     if producer.get(feature) is None:  # the head must sit on a computed map, not the image
         return None
-    wd, bd = dw[1], dw[2]
-    k = int(wd.shape[-1])
-    return HeadGraphs(detection=_detection_graph(model, feature), expand=_expand_graph(expand, act1),
-                      cells=_cell_graph(act2, project, final, eps), feature=feature, kernel=k,
-                      depthwise=np.ascontiguousarray(wd[:, 0].reshape(len(wd), k * k).T, np.float32),
-                      depthwise_bias=np.ascontiguousarray(bd, np.float32))
+    return HeadGraphs(detection=_detection_graph(model, feature),
+                      cells=_cell_graph(expand, act1, dw, act2, project, final, eps),
+                      feature=feature, kernel=int(dw[1].shape[-1]))
 
 
 def _normalisation_eps(producer, div, array) -> float | None:
@@ -140,9 +131,7 @@ def _normalisation_eps(producer, div, array) -> float | None:
 
 
 def _detection_graph(model, feature: str) -> bytes:
-    """The nodes ``det``, ``qlt`` and ``feature`` depend on, as a model with outputs ``det``, ``qlt`` and
-    ``feature`` channels-last, ``feat_hwc (1, h, w, C)`` (each cell's C values contiguous, the rows the
-    expand graph takes; ORT writes that layout straight from its blocked one)."""
+    """The nodes ``det``, ``qlt`` and ``feature`` depend on, as a model with those three outputs."""
     from onnx import TensorProto, helper
 
     g = model.graph
@@ -155,14 +144,11 @@ def _detection_graph(model, feature: str) -> bytes:
             needed.add(id(n))
             stack.extend(i for i in n.input if i)
     nodes = [n for n in g.node if id(n) in needed]
-    nodes.append(helper.make_node("Transpose", [feature], ["feat_hwc"], perm=[0, 2, 3, 1],
-                                  name="astrofeat_feat_channels_last"))
     used = {i for n in nodes for i in n.input}
     known = {v.name: v for v in (*g.output, *g.value_info)}
     graph = helper.make_graph(nodes, g.name or "astrofeat_detection", list(g.input),
                               [known.get(o) or helper.make_tensor_value_info(o, TensorProto.FLOAT, None)
-                               for o in ("det", "qlt")]
-                              + [helper.make_tensor_value_info("feat_hwc", TensorProto.FLOAT, None)],
+                               for o in outputs],
                               [i for i in g.initializer if i.name in used],
                               value_info=[v for v in g.value_info if v.name in used])
     sub = helper.make_model(graph, opset_imports=list(model.opset_import), ir_version=model.ir_version)
@@ -170,45 +156,10 @@ def _detection_graph(model, feature: str) -> bytes:
     return sub.SerializeToString()
 
 
-def _expand_graph(expand, act1) -> bytes:
-    """feat_cells (U, C) float32 -> e_pad (U + 1, E): the head's 1x1 expansion and activation on U cells,
-    then a zero row (the value a depthwise tap outside the map reads)."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
-
-    _, we, be = expand
-    e, c = we.shape[:2]
-    inits = [numpy_helper.from_array(np.ascontiguousarray(we[:, :, 0, 0].T, np.float32), "we"),
-             numpy_helper.from_array(np.ascontiguousarray(be, np.float32), "be"),
-             numpy_helper.from_array(np.zeros((1, e), np.float32), "zero_row")]
-    nodes = [helper.make_node("Gemm", ["feat_cells", "we", "be"], ["e_lin"])]
-    nodes += _copy_activation(act1, "e_lin", "e_act", "a1", inits)
-    nodes.append(helper.make_node("Concat", ["e_act", "zero_row"], ["e_pad"], axis=0))
-    graph = helper.make_graph(nodes, "astrofeat_descriptor_expand",
-                              [helper.make_tensor_value_info("feat_cells", TensorProto.FLOAT, ["cells", c])],
-                              [helper.make_tensor_value_info("e_pad", TensorProto.FLOAT, ["cells_and_zero", e])],
-                              inits)
-    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
-    onnx.checker.check_model(proto)
-    return proto.SerializeToString()
-
-
-def depthwise_cells(e_pad: np.ndarray, taps: np.ndarray, weights: np.ndarray, bias: np.ndarray) -> np.ndarray:
-    """The depthwise kxk filter at K cells: ``sum_j e_pad[taps[j]] * weights[j] + bias`` -> (K, E) float32.
-
-    e_pad (U + 1, E) expanded cells (last row zero), taps (k*k, K) rows of e_pad, weights (k*k, E), bias (E,).
-    """
-    acc = np.multiply(e_pad[taps[0]], weights[0])
-    for j in range(1, len(taps)):
-        acc += e_pad[taps[j]] * weights[j]
-    acc += bias
-    return acc
-
-
-def _cell_graph(act2, project, final, eps: float) -> bytes:
-    """d_lin (K, E) float32 (the depthwise filter's output, before its activation), corners (4, n) int64
-    rows of the K cells, weights (4, n, 1) float32 -> desc (n, D): the rest of the head on the K cells
-    (each L2-normalised, as the dense map), blended at the n points, normalised.
+def _cell_graph(expand, act1, dw, act2, project, final, eps: float) -> bytes:
+    """feat_cells (U, C) float32, taps (k*k, K) int64 row indices into the U expanded cells (U = the zero
+    row outside the map), corners (4, n) int64 rows of the K cells, weights (4, n, 1) float32 -> desc (n, D):
+    the head on the K cells (each L2-normalised, as the dense map), blended at the n points, normalised.
 
     The projection and the final 1x1 conv are two linear maps in a row (no activation between them), so
     they run as one product ``x (W_p W_f) + (b_p W_f + b_f)`` (composed in float64): ~11 % fewer
@@ -216,16 +167,34 @@ def _cell_graph(act2, project, final, eps: float) -> bytes:
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
+    _, we, be = expand
+    _, wd, bd = dw
     _, wp, bp = project
     _, wf, bf = final
-    e = wp.shape[1]
+    e, c = we.shape[:2]
+    k = wd.shape[-1]
     w_pf = wp[:, :, 0, 0].T.astype(np.float64) @ wf[:, :, 0, 0].T.astype(np.float64)
     b_pf = bp.astype(np.float64) @ wf[:, :, 0, 0].T.astype(np.float64) + bf
     inits = [numpy_helper.from_array(np.ascontiguousarray(a, np.float32), n) for a, n in
-             ((w_pf, "wpf"), (b_pf, "bpf"), (np.array(eps), "eps"), (np.array(1e-12), "eps_blend"))]
+             ((we[:, :, 0, 0].T, "we"), (be, "be"), (bd, "bd"), (w_pf, "wpf"), (b_pf, "bpf"),
+              (np.zeros((1, e)), "zero_row"), (np.array(eps), "eps"), (np.array(1e-12), "eps_blend"))]
     inits += [numpy_helper.from_array(np.array([1], np.int64), "axis1"),
               numpy_helper.from_array(np.array([0], np.int64), "axis0")]
-    nodes = _copy_activation(act2, "d_lin", "d_act", "a2", inits)
+    nodes = [helper.make_node("Gemm", ["feat_cells", "we", "be"], ["e_lin"])]
+    nodes += _copy_activation(act1, "e_lin", "e_act", "a1", inits)
+    nodes.append(helper.make_node("Concat", ["e_act", "zero_row"], ["e_pad"], axis=0))
+    acc = None
+    for j in range(k * k):  # tap j = (dy, dx) of the depthwise kernel, row-major
+        inits += [numpy_helper.from_array(np.array(j, np.int64), f"tap{j}"),
+                  numpy_helper.from_array(np.ascontiguousarray(wd[:, 0, j // k, j % k], np.float32), f"wd{j}")]
+        nodes += [helper.make_node("Gather", ["taps", f"tap{j}"], [f"idx{j}"], axis=0),
+                  helper.make_node("Gather", ["e_pad", f"idx{j}"], [f"g{j}"], axis=0),
+                  helper.make_node("Mul", [f"g{j}", f"wd{j}"], [f"m{j}"])]
+        if acc is not None:
+            nodes.append(helper.make_node("Add", [acc, f"m{j}"], [f"s{j}"]))
+        acc = f"m{j}" if acc is None else f"s{j}"
+    nodes.append(helper.make_node("Add", [acc, "bd"], ["d_lin"]))
+    nodes += _copy_activation(act2, "d_lin", "d_act", "a2", inits)
     nodes += [helper.make_node("Gemm", ["d_act", "wpf", "bpf"], ["q"]),
               helper.make_node("ReduceL2", ["q", "axis1"], ["q_norm"], keepdims=1),
               helper.make_node("Max", ["q_norm", "eps"], ["q_den"]),
@@ -239,7 +208,8 @@ def _cell_graph(act2, project, final, eps: float) -> bytes:
               helper.make_node("Div", ["blend", "b_den"], ["desc"])]
     graph = helper.make_graph(
         nodes, "astrofeat_descriptor_cells",
-        [helper.make_tensor_value_info("d_lin", TensorProto.FLOAT, ["keypoint_cells", e]),
+        [helper.make_tensor_value_info("feat_cells", TensorProto.FLOAT, ["cells", c]),
+         helper.make_tensor_value_info("taps", TensorProto.INT64, [k * k, "keypoint_cells"]),
          helper.make_tensor_value_info("corners", TensorProto.INT64, [4, "keypoints"]),
          helper.make_tensor_value_info("weights", TensorProto.FLOAT, [4, "keypoints", 1])],
         [helper.make_tensor_value_info("desc", TensorProto.FLOAT, ["keypoints", wf.shape[0]])], inits)

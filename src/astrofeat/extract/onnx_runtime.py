@@ -112,8 +112,7 @@ class OnnxExtractor(DenseExtractor):
                          size_multiple=size_multiple, fingerprint=file_sha256(path))
         self.precision = self.metadata.get("precision") or ("int8" if self._has_quantize_nodes() else "fp32")
         self.head = None
-        # wall, CPU of the head at the cells (both graphs and the depthwise; bench books it to inference)
-        self.cell_run_seconds = [0.0, 0.0]
+        self.cell_run_seconds = [0.0, 0.0]  # wall, CPU spent in the cell graph (bench books it to inference)
         if sparse_head and self.stride > 1:
             self._load_head()
 
@@ -127,7 +126,6 @@ class OnnxExtractor(DenseExtractor):
             return
         self.head = graphs
         self.detection_session = make_session(graphs.detection, self.threads, f"{self.path} (detection graph)")
-        self.expand_session = make_session(graphs.expand, self.threads, f"{self.path} (descriptor expansion)")
         self.cell_session = make_session(graphs.cells, self.threads, f"{self.path} (descriptor cells)")
 
     def _measure_stride(self) -> int:
@@ -162,29 +160,28 @@ class OnnxExtractor(DenseExtractor):
         return {"des": out["des"][0], "det": out["det"][0, 0], "qlt": out["qlt"][0, 0]}
 
     def detection_maps(self, image: np.ndarray) -> dict[str, np.ndarray]:
-        """``det (H, W)``, ``qlt (H, W)`` and the descriptor head's input, channels last, ``feat (H/s, W/s, C)``
-        of one image (needs :attr:`head`)."""
+        """``det (H, W)``, ``qlt (H, W)`` and the descriptor head's input ``feat (C, H/s, W/s)`` of one
+        image (needs :attr:`head`)."""
         x = np.ascontiguousarray(image, np.float32)[None, None]
         det, qlt, feat = self.detection_session.run(None, {self.input_name: x})
         return {"det": det[0, 0], "qlt": qlt[0, 0], "feat": feat[0]}
 
     def describe(self, feat: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """Descriptors ``(n, D)`` at level pixels ``xy (n, 2)`` from the head input ``feat (h, w, C)``: the
+        """Descriptors ``(n, D)`` at level pixels ``xy (n, 2)`` from the head input ``feat (C, h, w)``: the
         head on the cells bilinear sampling reads, blended there as :func:`sample_descriptors` blends the
         dense map (the cell graph does both, in float32)."""
-        from astrofeat.extract.onnx_head import depthwise_cells, head_cells
+        from astrofeat.extract.onnx_head import head_cells
 
-        hs, ws, c = feat.shape
+        c, hs, ws = feat.shape
         if len(xy) == 0:
             return np.zeros((0, self.cell_session.get_outputs()[0].shape[-1]), np.float32)
         cells, inputs, taps, corners, fu, fv = head_cells(xy, self.stride, hs, ws, self.head.kernel)
-        rows = feat.reshape(hs * ws, c)[inputs]  # (U, C), contiguous
+        rows = feat.reshape(c, hs * ws).take(inputs, axis=1).T  # (U, C); ORT copies a transposed view itself
         fu, fv = fu.astype(np.float32), fv.astype(np.float32)
         weights = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])[:, :, None]  # (4, n, 1)
         t, c0 = time.perf_counter(), time.process_time()
-        e_pad = self.expand_session.run(None, {"feat_cells": rows})[0]  # (U + 1, E)
-        d_lin = depthwise_cells(e_pad, taps, self.head.depthwise, self.head.depthwise_bias)  # (K, E)
-        desc = self.cell_session.run(None, {"d_lin": d_lin, "corners": corners, "weights": weights})[0]  # (n, D)
+        desc = self.cell_session.run(None, {"feat_cells": rows, "taps": taps, "corners": corners,
+                                            "weights": weights})[0]  # (n, D)
         self.cell_run_seconds[0] += time.perf_counter() - t
         self.cell_run_seconds[1] += time.process_time() - c0
         return desc
