@@ -332,11 +332,10 @@ class DistillLoss(nn.Module):
             total = torch.exp(-w1) * descriptor + 2.0 * torch.exp(-w2) * detection + w1 + w2
             extra = {}
             if self.config.scale_views and view is not None:
-                view_targets = targets
+                _, target_des, t_max, t_idx, held, cell = targets
                 if self.config.scale_target == "student":
-                    own = sample_at_peaks(des_s, targets[3], targets[5]).detach()
-                    view_targets = (targets[0], own, *targets[2:])
-                view_des, view_det = self._view_terms(view, *view_targets)
+                    target_des = sample_at_peaks(des_s, t_idx, cell).detach()
+                view_des, view_det = self._view_terms(view, target_des, t_max, t_idx, held, cell)
                 view_total = torch.exp(-w1) * view_des
                 if self.config.scale_detection:
                     view_total = view_total + 2.0 * torch.exp(-w2) * view_det
@@ -353,15 +352,13 @@ class DistillLoss(nn.Module):
         }
         return total, terms
 
-    def _view_terms(self, view: Mapping[str, Tensor], target_det, target_des, t_max, t_idx, held, cell
+    def _view_terms(self, view: Mapping[str, Tensor], target_des, t_max, t_idx, held, cell
                     ) -> tuple[Tensor, Tensor]:
         """``L_scale``'s descriptor and detection terms on the rescaled view (module docstring)."""
         des_v, det_v = unpack_output(view, "view", ("des", "det"))
-        grid = peak_grid(t_idx, cell)
-        at = F.grid_sample(loss_dtype(des_v), grid, mode="bilinear", padding_mode="border", align_corners=False)
-        descriptor = infonce_per_image(F.normalize(at, dim=1), target_des, held, self.config.temperature)
+        descriptor = infonce_per_image(sample_at_peaks(des_v, t_idx, cell), target_des, held, self.config.temperature)
         near = F.max_pool2d(loss_dtype(det_v), 3, stride=1, padding=1)
-        k = F.grid_sample(near, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        k = F.grid_sample(near, peak_grid(t_idx, cell), mode="bilinear", padding_mode="border", align_corners=False)
         clip = (LOGODDS_MIN, LOGODDS_MAX)
         detection = (log_odds(k).clamp(*clip) - log_odds(t_max).clamp(*clip)).pow(2).mean()
         return descriptor, detection
