@@ -405,6 +405,24 @@ def test_bench_command_defaults_are_the_plans() -> None:
     assert BENCH_METHODS == ",".join(DEFAULT_METHODS)
 
 
+def test_bench_tiles_are_the_same_pixels_as_pgm_and_png(tmp_path: Path) -> None:
+    """The generated frames: uncompressed PGM by default (a camera's raw frame), PNG on request, the same
+    pixels either way; an unknown format is refused."""
+    from astrofeat.deploy.bench.plan import make_tiles
+    from astrofeat.io import read_image
+
+    pgm = make_tiles(tmp_path / "pgm", 3, 80, seed=4)
+    png = make_tiles(tmp_path / "png", 3, 80, seed=4, frame_format="png")
+    assert [p.suffix for p in pgm] == [".pgm"] * 3 and [p.suffix for p in png] == [".png"] * 3
+    assert pgm[0].stat().st_size == len(b"P5\n80 80\n255\n") + 80 * 80  # header and raw bytes, nothing else
+    for a, b in zip(pgm, png):
+        ia, ib = read_image(a), read_image(b)
+        assert ia.shape == (80, 80) and ia.dtype == np.uint8 and ia.std() > 5
+        np.testing.assert_array_equal(ia, ib)
+    with pytest.raises(ValueError, match="frame format"):
+        make_tiles(tmp_path / "x", 1, 80, frame_format="jpg")
+
+
 def test_sparse_descriptor_head_gives_the_dense_graphs_features(lafe) -> None:
     """LAFE's descriptor head at the keypoints' cells only: the same keypoints and scores as the whole
     graph, descriptors equal to float32 rounding, on one scale and on a pyramid."""

@@ -647,6 +647,49 @@ def test_stem_transfer_keeps_the_rest_and_learns_the_old_stride4_features(tiny, 
     assert trainer.best_mscore["value"] == max(float(r["m_score"]) for r in rows)
 
 
+def test_head_transfer_prunes_the_descriptor_head_and_learns_the_old_descriptors(tiny, teacher, tmp_path):
+    """`head-transfer`: the expansion-3 LAFE keeps everything outside the descriptor GIRB bit for bit, its
+    hidden channels are the source's most important ones (their expansion rows and depthwise kernels copied),
+    the head's cosine to the source's descriptors rises with training, and the checkpoint loads."""
+    from astrofeat.models.registry import build, load, save_checkpoint
+    from astrofeat.train.head_transfer import channel_importance, head_transfer_model, transfer_head
+    from astrofeat.train.teacher_bank import build_bank
+
+    bank = tmp_path / "bank"
+    build_bank(config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS), bank, 6, progress=False)
+    torch.manual_seed(0)
+    source = build("lafe").train()
+    crops = torch.from_numpy(np.load(bank / "image.npy").astype(np.float32))
+    with torch.no_grad():  # BN statistics of real crops, as a trained network has
+        for _ in range(20):
+            source(crops)
+    source.eval()
+    new, kept = head_transfer_model(source, 3, crops)
+    c_in = source.descriptor[0].cfg.in_channels
+    assert new.config.desc_expansion == 3 and new.descriptor[0].cfg.expanded_channels == 3 * c_in == len(kept)
+    importance = channel_importance(source, crops)
+    assert importance[kept].min() >= importance[np.setdiff1d(np.arange(6 * c_in), kept.numpy())].max()
+    src = source.state_dict()
+    for k, v in new.state_dict().items():
+        if not k.startswith("descriptor.0."):
+            assert torch.equal(v, src[k]), k
+    assert torch.equal(new.descriptor[0].expand[0].weight, src["descriptor.0.expand.0.weight"][kept])
+    assert torch.equal(new.descriptor[0].depthwise[0].weight, src["descriptor.0.depthwise.0.weight"][kept])
+    assert torch.equal(new.descriptor[0].project[0].weight, src["descriptor.0.project.0.weight"][:, kept])
+    with pytest.raises(ValueError, match="expansion must be"):
+        head_transfer_model(source, 6, crops)
+    log: list = []
+    net = transfer_head(source, bank, expansion=3, steps=60, batch=4, lr=3e-3, progress=False, log=log)
+    assert log[-1][2] > log[0][2]  # mean cosine to the source's descriptors rises
+    assert all(torch.equal(v, new.state_dict()[k]) for k, v in net.state_dict().items()
+               if not k.startswith("descriptor."))
+    again = load(save_checkpoint(net, tmp_path / "e3"))
+    x = torch.rand(1, 1, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(again(x)["des"], net(x)["des"])
+    assert again.config.desc_expansion == 3
+
+
 def test_a_det_block_starts_as_the_identity_from_a_lafe_without_one(tiny, teacher, tmp_path):
     """det_head=girb from a conv-head LAFE: the start computes the same maps, events.csv says which
     tensors started fresh, and a start that lacks anything else is still refused."""

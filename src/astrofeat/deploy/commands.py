@@ -99,6 +99,8 @@ def bench_cmd(
                                                     "tiles of the bundled Moon texture"),
     count: int = typer.Option(8, help="images per measurement (the first is a warm-up)"),
     source_size: int = typer.Option(1024, help="side of the generated tiles on disk"),
+    frame_format: str = typer.Option("pgm", help="file format of the generated tiles: pgm (uncompressed, as a "
+                                                 "camera frame) or png (the load stage then times a PNG decoder)"),
     repeats: int = typer.Option(5, help="round-robin runs of every measurement"),
     time_limit: float = typer.Option(30.0, help="seconds of timed work per measurement (at least 2 images)"),
     threshold: float = typer.Option(0.0, help="detection threshold (0: every method returns the full budget)"),
@@ -109,7 +111,7 @@ def bench_cmd(
     from astrofeat.deploy.bench import BenchConfig, run_bench
 
     cfg = BenchConfig(size=size, threads=tuple(threads.split(",")), methods=tuple(m for m in methods.split(",") if m),
-                      images=images, count=count, source_size=source_size, repeats=repeats, time_limit_s=time_limit,
+                      images=images, count=count, source_size=source_size, frame_format=frame_format, repeats=repeats, time_limit_s=time_limit,
                       threshold=threshold, exporter=exporter)
     res = run_bench(cfg, out, echo=lambda m: typer.echo(m, err=True))
     typer.echo(res.markdown)

@@ -124,7 +124,48 @@ def stem_transfer_cmd(
     typer.echo(f"{out}: LAFE with stem {stem} ({sum(p.numel() for p in net.parameters())} parameters)")
 
 
+def head_transfer_cmd(
+    source: str = typer.Argument(..., help="a LAFE: shipped name (lafe, lafe-sm) or checkpoint folder"),
+    bank: Path = typer.Option(..., "--bank", help="teacher bank whose crops train the head (`astrofeat distill-bank`)"),
+    out: Path = typer.Option(..., "--out", help="checkpoint folder to write (for train.init or shipping)"),
+    expansion: int = typer.Option(3, "--expansion", help="the new descriptor GIRB's expansion (the source's: 6)"),
+    steps: int = typer.Option(3000, "--steps", help="optimiser steps"),
+    batch: int = typer.Option(16, "--batch", help="crops per step"),
+    lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate (cosine decay)"),
+    threads: int = typer.Option(0, "--threads", help="torch threads (0 = torch's default)"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
+) -> None:
+    """Make the cheaper-head LAFE (model.config.desc_expansion=EXPANSION) of SOURCE: the source's most
+    important hidden channels of the descriptor head kept, then the head trained to reproduce SOURCE's dense
+    descriptors on the bank's crops, everything else frozen (train/head_transfer.py)."""
+    import torch
+
+    from astrofeat.lock import output_lock
+    from astrofeat.models.registry import load, save_checkpoint
+    from astrofeat.train.head_transfer import transfer_head
+
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        src = load(source)
+        log: list = []
+        with output_lock(out, "head-transfer"):
+            net = transfer_head(src, bank, expansion=expansion, steps=steps, batch=batch, lr=lr,
+                                progress=progress, log=log)
+            notes = (f"head-transfer from {source}: descriptor GIRB pruned to expansion {expansion} and regressed "
+                     f"on {bank} for {steps} steps of {batch} crops, lr {lr}; final mean cosine to the source's "
+                     f"descriptors {log[-1][2]:.4f}" if log else "")
+            save_checkpoint(net, out, meta={"steps": steps, "notes": notes})
+    except (ValueError, FileNotFoundError) as e:
+        raise typer.BadParameter(str(e)) from None
+    for step, loss, cos in log[::max(1, len(log) // 6)] + log[-1:]:
+        typer.echo(f"step {step}: loss {loss:.5g}, mean cosine {cos:.4f}")
+    typer.echo(f"{out}: LAFE with descriptor expansion {expansion} ({sum(p.numel() for p in net.parameters())} "
+               f"parameters)")
+
+
 def register(app: typer.Typer) -> None:
     app.command("train")(train_cmd)
     app.command("distill-bank")(distill_bank_cmd)
     app.command("stem-transfer")(stem_transfer_cmd)
+    app.command("head-transfer")(head_transfer_cmd)

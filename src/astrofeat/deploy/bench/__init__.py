@@ -4,7 +4,8 @@ Like the paper's on-board measurement (LAFE through ONNX Runtime: load 6.4 %, re
 inference 84.1 %, sparse extraction 6.1 %, save 0.4 %; memory below 400 MB), each image's time is
 split into
 
-- ``load``: read and decode the image file (8-bit PNG);
+- ``load``: read and decode the image file (the generated tiles: 8-bit PGM, uncompressed as a camera
+  frame, or PNG with ``--frame-format png``);
 - ``resize``: to float32 and to the ``size`` x ``size`` network input (a single scale);
 - ``inference``: the dense maps (network forward; for the classical baselines, OpenCV's detection
   and description, which include their own keypoint selection);

@@ -23,6 +23,7 @@ class BenchConfig:
     images: str | None = None  # image source (dataset, folder, list, glob); None: Moon-texture tiles
     count: int = 8  # images per measurement (the first is the warm-up)
     source_size: int = 1024  # side of the generated tiles on disk (the paper resized 1024^2 frames)
+    frame_format: str = "pgm"  # generated tiles: "pgm" (uncompressed, as a camera delivers a frame) or "png"
     repeats: int = 5
     time_limit_s: float = 30.0  # per measurement: stop after this much timed work (at least 2 images)
     threshold: float = 0.0
@@ -68,12 +69,21 @@ def thread_counts(spec) -> list[int]:
     return out
 
 
-def make_tiles(folder: Path, count: int, side: int, seed: int = 0) -> list[Path]:
-    """``count`` grayscale PNG tiles ``side`` x ``side`` cut from the bundled Moon texture (random
-    crops, flips and sensor-like noise), standing in for camera frames when no images are given."""
+FRAME_FORMATS = ("pgm", "png")
+
+
+def make_tiles(folder: Path, count: int, side: int, seed: int = 0, frame_format: str = "pgm") -> list[Path]:
+    """``count`` grayscale tiles ``side`` x ``side`` cut from the bundled Moon texture (random crops, flips
+    and sensor-like noise), standing in for camera frames when no images are given. ``frame_format``:
+    ``"pgm"`` (8-bit binary PGM: the raw pixels behind a short header, as a camera or a PDS ``.IMG``
+    delivers a frame; reading one is a copy) or ``"png"`` (zlib-compressed: the ``load`` stage then
+    measures a PNG decoder, ~8 ms for 1024^2 here)."""
     import cv2
 
-    from astrofeat.io import read_image, write_png
+    from astrofeat.io import atomic_write_bytes, read_image, write_png
+
+    if frame_format not in FRAME_FORMATS:
+        raise ValueError(f"frame format must be one of {FRAME_FORMATS}, got {frame_format!r}")
 
     moon = read_image(Path(__file__).resolve().parents[2] / "resources" / "moon.png").astype(np.float32)
     rng = np.random.default_rng(seed)
@@ -87,13 +97,18 @@ def make_tiles(folder: Path, count: int, side: int, seed: int = 0) -> list[Path]
         if rng.random() < 0.5:
             tile = tile[:, ::-1]
         tile = tile + rng.normal(0.0, 2.0, tile.shape)
-        paths.append(write_png(folder / f"tile_{i:03d}.png", np.clip(np.rint(tile), 0, 255).astype(np.uint8)))
+        tile = np.clip(np.rint(tile), 0, 255).astype(np.uint8)
+        if frame_format == "png":
+            paths.append(write_png(folder / f"tile_{i:03d}.png", tile))
+        else:
+            header = f"P5\n{side} {side}\n255\n".encode("ascii")  # netpbm binary graymap
+            paths.append(atomic_write_bytes(folder / f"tile_{i:03d}.pgm", header + tile.tobytes()))
     return paths
 
 
 def bench_images(cfg: BenchConfig, work: Path) -> list[Path]:
     if cfg.images is None:
-        return make_tiles(work / "images", cfg.count, cfg.source_size, cfg.seed)
+        return make_tiles(work / "images", cfg.count, cfg.source_size, cfg.seed, cfg.frame_format)
     from astrofeat.deploy.inputs import image_source
     from astrofeat.deploy.quantize import pick
 
