@@ -234,6 +234,41 @@ def test_collect_images_names_relative_to_each_root(tmp_path: Path) -> None:
         collect_images([str(tmp_path / "b" / "*.txt")])
 
 
+def test_feature_groups_are_written_as_h5py_writes_them(tmp_path: Path) -> None:
+    """write_group's low-level datasets: the names, shapes, dtypes, values and layout (contiguous, no
+    filters) that h5py's create_dataset gives, for a full and an empty set of features."""
+    import h5py
+
+    from astrofeat.extract.feature_file import write_group
+    from astrofeat.features import Features
+
+    rng = np.random.default_rng(3)
+    full = Features(keypoints=rng.random((7, 2)) * 64, scales=np.ones(7), scores=rng.random(7),
+                    descriptors=rng.random((7, 16)).astype(np.float32), image_size=(64, 48), extra={"note": "x"})
+    empty = Features(keypoints=np.zeros((0, 2)), scales=np.zeros(0), scores=np.zeros(0),
+                     descriptors=np.zeros((0, 16), np.float32), image_size=(64, 48))
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        for name, feats in (("full", full), ("empty", empty)):
+            write_group(f.create_group(name), feats)
+            ref = f.create_group(name + "_ref")
+            ref.create_dataset("keypoints", data=feats.keypoints.astype(np.float32))
+            ref.create_dataset("descriptors", data=feats.descriptors.T.astype(np.float32))
+            ref.create_dataset("scores", data=feats.scores.astype(np.float32))
+            ref.create_dataset("scales", data=feats.scales.astype(np.float32))
+            ref.create_dataset("image_size", data=np.array(feats.image_size, np.int64))
+    with h5py.File(tmp_path / "f.h5", "r") as f:
+        assert f["full"].attrs["note"] == "x"
+        for name in ("full", "empty"):
+            g, ref = f[name], f[name + "_ref"]
+            assert sorted(g) == sorted(ref) == ["descriptors", "image_size", "keypoints", "scales", "scores"]
+            for k in g:
+                a, b = g[k], ref[k]
+                assert (a.shape, a.dtype, a.chunks, a.compression) == (b.shape, b.dtype, b.chunks, b.compression), k
+                assert a.id.get_create_plist().get_layout() == b.id.get_create_plist().get_layout(), k
+                np.testing.assert_array_equal(a[()], b[()])
+        assert f["full/descriptors"].shape == (16, 7) and f["empty/keypoints"].shape == (0, 2)
+
+
 def test_atomic_feature_file_discards_a_staged_group(tmp_path: Path) -> None:
     path = tmp_path / "f.h5"
     f = Features(np.ones((3, 2)), np.ones(3), np.ones(3), np.eye(3, 4), (40, 30))
@@ -430,6 +465,9 @@ def test_sparse_descriptor_head_gives_the_dense_graphs_features(lafe) -> None:
         head = OnnxExtractor(lafe["onnx"], cfg, threads=1)
         dense = OnnxExtractor(lafe["onnx"], cfg, threads=1, sparse_head=False)
         assert head.head is not None and dense.head is None
+        # LAFE's qlt is ones: the detection graph leaves it out and the extractor hands a broadcast view
+        assert head.head.qlt_ones and [o.name for o in head.detection_session.get_outputs()][:1] == ["det"]
+        assert len(head.detection_session.get_outputs()) == 2
         for h, w in ((96, 128), (200, 184)):
             img = _image(h, w, seed=w)
             fa, fb = head.extract(img), dense.extract(img)

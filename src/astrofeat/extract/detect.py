@@ -164,7 +164,7 @@ def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, bor
     keep = raw >= threshold
     if not keep.all():
         xs, ys, flat, raw = xs[keep], ys[keep], flat[keep], raw[keep]
-    scores = raw * qlt.ravel()[flat]
+    scores = raw * qlt[ys, xs]  # not qlt.ravel(): that would copy a broadcast view of ones
     local = (ys - o) * wr + (xs - o)  # index into the region's maps
     sm, pk = smooth.ravel(), peaks.ravel()
 

@@ -7,7 +7,8 @@ of LAFE's forward pass, while bilinear sampling at N = round(0.001 h w) keypoint
 exported graph by its pattern and returns
 
 - the **detection graph**: the same graph up to ``det``, ``qlt`` and the head's input feature map
-  (an exact sub-graph, so ``det`` and ``qlt`` are computed by the same nodes);
+  (an exact sub-graph, so ``det`` and ``qlt`` are computed by the same nodes; a ``qlt`` that is a constant
+  map of ones, LAFE's, is left out and the extractor returns a broadcast view of ones for it);
 - the **cell graph**: the head's operations on a list of cells, as matrix products: expand on the cells
   the depthwise kernels reach, the depthwise filter as one gather and multiply per tap (zero outside the
   map, as the dense graph's zero padding), project and the final conv (one product: both are linear), the
@@ -33,10 +34,11 @@ ACTIVATIONS = ("HardSwish", "Relu", "Clip", "LeakyRelu", "HardSigmoid", "Sigmoid
 class HeadGraphs:
     """The two graphs (serialised ONNX models) and the facts the extractor needs."""
 
-    detection: bytes  # image -> det, qlt, feat
+    detection: bytes  # image -> det, qlt, feat (det, feat when qlt_ones)
     cells: bytes  # feat_cells (U, C), taps (k*k, K), corners (4, n), weights (4, n, 1) -> desc (n, D)
     feature: str  # name of the head's input in the detection graph
     kernel: int  # depthwise kernel side k (odd)
+    qlt_ones: bool = False  # the graph's qlt is a constant 1 (LAFE has no reliability map): not computed
 
 
 def _attrs(node) -> dict:
@@ -101,9 +103,29 @@ def split_descriptor_head(model) -> HeadGraphs | None:
     feature = expand[0].input[0]
     if producer.get(feature) is None:  # the head must sit on a computed map, not the image
         return None
-    return HeadGraphs(detection=_detection_graph(model, feature),
+    ones = _constant_ones(producer, "qlt", array)
+    return HeadGraphs(detection=_detection_graph(model, feature, with_qlt=not ones),
                       cells=_cell_graph(expand, act1, dw, act2, project, final, eps),
-                      feature=feature, kernel=int(dw[1].shape[-1]))
+                      feature=feature, kernel=int(dw[1].shape[-1]), qlt_ones=ones)
+
+
+def _constant_ones(producer, name: str, array) -> bool:
+    """Whether ``name`` is ``Expand(1, shape)`` or ``ConstantOfShape(shape, value=1)`` (``torch.ones_like`` as
+    the dynamo / TorchScript exporters write it): a map of ones whatever the image, which the extractor can
+    stand in for with a broadcast view instead of 1 MB of output."""
+    from onnx import numpy_helper
+
+    node = producer.get(name)
+    if node is None:
+        return False
+    if node.op_type == "Expand":
+        value = array(node.input[0])
+    elif node.op_type == "ConstantOfShape":
+        value = _attrs(node).get("value")
+        value = numpy_helper.to_array(value) if value is not None else np.zeros(1, np.float32)  # default: 0
+    else:
+        return False
+    return value is not None and value.size == 1 and float(np.asarray(value).ravel()[0]) == 1.0
 
 
 def _normalisation_eps(producer, div, array) -> float | None:
@@ -130,13 +152,14 @@ def _normalisation_eps(producer, div, array) -> float | None:
     return None
 
 
-def _detection_graph(model, feature: str) -> bytes:
-    """The nodes ``det``, ``qlt`` and ``feature`` depend on, as a model with those three outputs."""
+def _detection_graph(model, feature: str, with_qlt: bool = True) -> bytes:
+    """The nodes ``det``, ``qlt`` (unless not ``with_qlt``) and ``feature`` depend on, as a model with those
+    outputs."""
     from onnx import TensorProto, helper
 
     g = model.graph
     producer = {o: n for n in g.node for o in n.output}
-    outputs = ["det", "qlt", feature]
+    outputs = ["det", "qlt", feature] if with_qlt else ["det", feature]
     needed, stack = set(), list(outputs)
     while stack:
         n = producer.get(stack.pop())

@@ -163,7 +163,11 @@ class OnnxExtractor(DenseExtractor):
         """``det (H, W)``, ``qlt (H, W)`` and the descriptor head's input ``feat (C, H/s, W/s)`` of one
         image (needs :attr:`head`)."""
         x = np.ascontiguousarray(image, np.float32)[None, None]
-        det, qlt, feat = self.detection_session.run(None, {self.input_name: x})
+        out = self.detection_session.run(None, {self.input_name: x})
+        if self.head.qlt_ones:  # LAFE: qlt is ones; a read-only broadcast view, nothing computed or copied
+            det, feat = out
+            return {"det": det[0, 0], "qlt": np.broadcast_to(np.float32(1.0), det.shape[-2:]), "feat": feat[0]}
+        det, qlt, feat = out
         return {"det": det[0, 0], "qlt": qlt[0, 0], "feat": feat[0]}
 
     def describe(self, feat: np.ndarray, xy: np.ndarray) -> np.ndarray:
