@@ -99,29 +99,40 @@ def stem_transfer_cmd(
     """Make the fast-stem LAFE (model.config.stem=s4 or s4dw) of SOURCE: its stride-8 blocks and heads, and a
     stride-4 stem trained to reproduce SOURCE's stride-4 features on the bank's crops
     (train/stem_transfer.py). Distil the result with `train.init=OUT model.config.stem=STEM`."""
+    from astrofeat.train.stem_transfer import transfer_stem
+
+    net = _transfer(
+        "stem-transfer", source, out, threads, "relative error",
+        lambda src, log: transfer_stem(src, bank, steps=steps, batch=batch, lr=lr, stem_channels=stem_channels,
+                                       progress=progress, log=log, stem=stem),
+        lambda log: (f"stem-transfer from {source}: stride-4 stem {stem} ({stem_channels} channels) regressed on "
+                     f"{bank} for {steps} steps of {batch} crops, lr {lr}; final relative feature error "
+                     f"{log[-1][2]:.4f}"), steps)
+    typer.echo(f"{out}: LAFE with stem {stem} ({sum(p.numel() for p in net.parameters())} parameters)")
+
+
+def _transfer(command: str, source: str, out: Path, threads: int, measure: str, run, notes, steps: int):
+    """The stem / head transfer commands: load ``source``, ``run(network, log)`` under the output lock, save
+    the checkpoint with ``notes(log)``, print a few logged steps; errors as the command's bad parameter."""
     import torch
 
     from astrofeat.lock import output_lock
     from astrofeat.models.registry import load, save_checkpoint
-    from astrofeat.train.stem_transfer import transfer_stem
 
     if threads:
         torch.set_num_threads(threads)
+    log: list = []
     try:
         src = load(source)
-        log: list = []
-        with output_lock(out, "stem-transfer"):
-            net = transfer_stem(src, bank, steps=steps, batch=batch, lr=lr, stem_channels=stem_channels,
-                               progress=progress, log=log, stem=stem)
-            notes = (f"stem-transfer from {source}: stride-4 stem {stem} ({stem_channels} channels) regressed on "
-                     f"{bank} for {steps} steps of {batch} crops, lr {lr}; final relative feature error "
-                     f"{log[-1][2]:.4f}" if log else "")
-            save_checkpoint(net, out, meta={"steps": steps, "notes": notes})
+        with output_lock(out, command):
+            net = run(src, log)
+            save_checkpoint(net, out, meta={"steps": steps, "notes": notes(log) if log else ""})
     except (ValueError, FileNotFoundError) as e:
         raise typer.BadParameter(str(e)) from None
-    for step, loss, rel in log[::max(1, len(log) // 6)] + log[-1:]:
-        typer.echo(f"step {step}: loss {loss:.5g}, relative error {rel:.4f}")
-    typer.echo(f"{out}: LAFE with stem {stem} ({sum(p.numel() for p in net.parameters())} parameters)")
+    shown = log[::max(1, len(log) // 6)]
+    for step, loss, value in shown + ([log[-1]] if log and shown[-1] is not log[-1] else []):
+        typer.echo(f"step {step}: loss {loss:.5g}, {measure} {value:.4f}")
+    return net
 
 
 def head_transfer_cmd(
@@ -138,28 +149,15 @@ def head_transfer_cmd(
     """Make the cheaper-head LAFE (model.config.desc_expansion=EXPANSION) of SOURCE: the source's most
     important hidden channels of the descriptor head kept, then the head trained to reproduce SOURCE's dense
     descriptors on the bank's crops, everything else frozen (train/head_transfer.py)."""
-    import torch
-
-    from astrofeat.lock import output_lock
-    from astrofeat.models.registry import load, save_checkpoint
     from astrofeat.train.head_transfer import transfer_head
 
-    if threads:
-        torch.set_num_threads(threads)
-    try:
-        src = load(source)
-        log: list = []
-        with output_lock(out, "head-transfer"):
-            net = transfer_head(src, bank, expansion=expansion, steps=steps, batch=batch, lr=lr,
-                                progress=progress, log=log)
-            notes = (f"head-transfer from {source}: descriptor GIRB pruned to expansion {expansion} and regressed "
+    net = _transfer(
+        "head-transfer", source, out, threads, "mean cosine",
+        lambda src, log: transfer_head(src, bank, expansion=expansion, steps=steps, batch=batch, lr=lr,
+                                       progress=progress, log=log),
+        lambda log: (f"head-transfer from {source}: descriptor GIRB pruned to expansion {expansion} and regressed "
                      f"on {bank} for {steps} steps of {batch} crops, lr {lr}; final mean cosine to the source's "
-                     f"descriptors {log[-1][2]:.4f}" if log else "")
-            save_checkpoint(net, out, meta={"steps": steps, "notes": notes})
-    except (ValueError, FileNotFoundError) as e:
-        raise typer.BadParameter(str(e)) from None
-    for step, loss, cos in log[::max(1, len(log) // 6)] + log[-1:]:
-        typer.echo(f"step {step}: loss {loss:.5g}, mean cosine {cos:.4f}")
+                     f"descriptors {log[-1][2]:.4f}"), steps)
     typer.echo(f"{out}: LAFE with descriptor expansion {expansion} ({sum(p.numel() for p in net.parameters())} "
                f"parameters)")
 

@@ -18,7 +18,6 @@ result is a checkpoint for ``train.init``; a distillation from the bank can trai
 """
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -99,58 +98,30 @@ def transfer_head(source, bank: str | Path, expansion: int = 3, steps: int = 200
     the bank's crops (``image``, (N, 1, c, c) float16; Adam, cosine decay to 0.01 lr, the backbone and the
     detection head frozen and left bit-identical, BN statistics of the head fixed). Returns the new network in
     eval mode; ``log`` (if given) receives ``(step, loss, mean cosine)`` every 50 steps and at step 0."""
+    from astrofeat.train.stem_transfer import bank_crops, fit_part
     from astrofeat.train.teacher_bank import open_bank
 
     images = open_bank(bank)[1]["image"]
     rng = np.random.default_rng(seed)
     source = source.eval()
-
-    def crops(n: int) -> torch.Tensor:
-        idx = np.sort(rng.choice(len(images), size=min(n, len(images)), replace=False))
-        return torch.from_numpy(np.asarray(images[idx], np.float32))
-
-    new, _ = head_transfer_model(source, expansion, crops(64))
+    new, _ = head_transfer_model(source, expansion, bank_crops(images, 64, rng))
     new.eval()  # the head's BN keeps the pruned channels' running statistics
     head = new.descriptor
-    for p in new.parameters():
-        p.requires_grad_(False)
-    for p in head.parameters():
-        p.requires_grad_(True)
-    opt = torch.optim.Adam(head.parameters(), lr=lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * s / steps)))
 
-    def batch_loss(x: torch.Tensor) -> torch.Tensor:
+    def loss_of(x: torch.Tensor, logged: bool):
         with torch.no_grad():
             f = source.backbone(x)
             target = source.descriptor(f)
-        return _cosine_loss(head(f), target)
+        loss = _cosine_loss(head(f), target)
+        value = float(loss.detach()) if logged else 0.0
+        return loss, ((value, 1.0 - value) if logged else None)
 
     if log is not None:
         with torch.no_grad():
-            loss0 = float(batch_loss(crops(batch)))
+            loss0 = float(loss_of(bank_crops(images, batch, rng), False)[0])
         log.append((0, loss0, 1.0 - loss0))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=steps, desc="head transfer", unit="step")
-    for step in range(1, steps + 1):
-        x = crops(batch)
-        if rng.random() < 0.5:  # flips add variety to the bank's crops for free
-            x = x.flip(-1)
-        loss = batch_loss(x)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        if log is not None and (step % 50 == 0 or step == steps):
-            value = float(loss.detach())
-            log.append((step, value, 1.0 - value))
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{float(loss.detach()):.4g}")
-    if bar is not None:
-        bar.close()
+    fit_part(new, head, lambda: bank_crops(images, batch, rng), loss_of, rng, steps, lr, "head transfer",
+             progress, log)
     for p in new.parameters():
         p.requires_grad_(True)
     return new.eval()

@@ -82,46 +82,66 @@ def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, 
     new, old = stem_transfer_model(source, stem_channels, stem)
     images = open_bank(bank)[1]["image"]
     trained = new.backbone[0]  # the new stem
-    for p in new.parameters():
-        p.requires_grad_(False)
-    for p in trained.parameters():
-        p.requires_grad_(True)
-    opt = torch.optim.Adam(trained.parameters(), lr=lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * s / steps)))
     rng = np.random.default_rng(seed)
     trained.train()
     with torch.no_grad():  # data-dependent start: the projection's BN gives each channel the target's mean and spread
-        idx = np.sort(rng.choice(len(images), size=min(64, len(images)), replace=False))
-        x = torch.from_numpy(np.asarray(images[idx], np.float32))
+        x = bank_crops(images, 64, rng)
         target = old(x)
         norm = trained[-1]
         norm.weight.copy_(target.std(dim=(0, 2, 3)).clamp_min(1e-3))
         norm.bias.copy_(target.mean(dim=(0, 2, 3)))
         if log is not None:
             log.append((0, *_errors(trained(x), target)))
+
+    def loss_of(x: torch.Tensor, logged: bool):
+        with torch.no_grad():
+            target = old(x)
+        out = trained(x)
+        return torch.mean((out - target) ** 2), (_errors(out.detach(), target) if logged else None)
+
+    fit_part(new, trained, lambda: bank_crops(images, batch, rng), loss_of, rng, steps, lr, "stem transfer",
+             progress, log)
+    return new.eval()
+
+
+def bank_crops(images, n: int, rng: np.random.Generator) -> torch.Tensor:
+    """(n, 1, c, c) float32: ``n`` distinct crops of the bank's ``image`` array drawn by ``rng`` (in index order)."""
+    idx = np.sort(rng.choice(len(images), size=min(n, len(images)), replace=False))
+    return torch.from_numpy(np.asarray(images[idx], np.float32))
+
+
+def fit_part(network: nn.Module, part: nn.Module, draw, loss_of, rng: np.random.Generator, steps: int, lr: float,
+             desc: str, progress: bool = True, log: list | None = None) -> None:
+    """Train ``part`` (a module of ``network``) alone, the rest of ``network`` frozen and left bit-identical:
+    Adam at ``lr`` with cosine decay to 0.01 lr over ``steps`` steps, each on a batch ``draw()`` flipped left to
+    right with probability 1/2 (the bank's crops are the teacher's view; flips add variety for free).
+    ``loss_of(x, logged)`` returns the loss and, when ``logged``, a tuple that ``log`` (if given) receives after
+    the step number every 50 steps and at the last. Used by the stem and head transfers."""
+    for p in network.parameters():
+        p.requires_grad_(False)
+    for p in part.parameters():
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(part.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * s / steps)))
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=steps, desc="stem transfer", unit="step")
+        bar = tqdm(total=steps, desc=desc, unit="step")
     for step in range(1, steps + 1):
-        idx = np.sort(rng.choice(len(images), size=min(batch, len(images)), replace=False))
-        x = torch.from_numpy(np.asarray(images[idx], np.float32))
-        if rng.random() < 0.5:  # the bank's crops are the teacher's view; flips add variety for free
+        x = draw()
+        if rng.random() < 0.5:
             x = x.flip(-1)
-        with torch.no_grad():
-            target = old(x)
-        out = trained(x)
-        loss = torch.mean((out - target) ** 2)
+        logged = log is not None and (step % 50 == 0 or step == steps)
+        loss, record = loss_of(x, logged)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         sched.step()
-        if log is not None and (step % 50 == 0 or step == steps):
-            log.append((step, *_errors(out.detach(), target)))
+        if logged:
+            log.append((step, *record))
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{float(loss):.4g}")
+            bar.set_postfix(loss=f"{float(loss.detach()):.4g}")
     if bar is not None:
         bar.close()
-    return new.eval()
