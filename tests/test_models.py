@@ -213,6 +213,27 @@ def test_macs_counted() -> None:
     assert 0.5e9 < count_macs(build("lafe")) < 2e9
 
 
+def test_lafe_descriptor_context_starts_switched_off():
+    """desc_context: a LAFE without it starts it unchanged (only context.* missing, LAFE.new_modules); once its
+    BN scale is non-zero it changes the descriptors, not the detections, at odd stride-8 sizes too."""
+    from dataclasses import replace
+
+    from astrofeat.models.registry import build, load
+
+    torch.manual_seed(0)
+    base = load("lafe").eval()  # trained weights: a random network's descriptors are nearly constant
+    net = build("lafe", replace(base.config, desc_context=True)).eval()
+    missing = net.load_state_dict(base.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("context.") for k in missing) and net.new_modules() == ("context.",)
+    x = torch.rand(1, 1, 200, 136)  # stride-8 map 25 x 17: the stride-16 context is upsampled back to it
+    with torch.no_grad():
+        assert torch.equal(net(x)["des"], base(x)["des"])
+        torch.nn.init.normal_(net.context[1][1].weight, 0.0, 1.0)
+        a, b = net(x), base(x)
+    assert a["des"].shape == b["des"].shape == (1, 128, 25, 17) and torch.equal(a["det"], b["det"])
+    assert (a["des"] - b["des"]).abs().max() > 1e-2
+
+
 def test_lafe_s4place_starts_as_the_conv_head_and_needs_a_stride4_stem():
     """det_head='s4place': a zero-initialised 1x1 conv of the stride-4 stem's map adds a logit offset per pixel
     of its 4x4 cell; a conv-head LAFE's weights start it unchanged (only place4.* missing, LAFE.new_modules)."""

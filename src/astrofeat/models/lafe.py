@@ -20,7 +20,7 @@ from torch import nn
 
 from astrofeat.models.backbones import BACKBONES, STRIDE4_STEMS, build_truncated
 from astrofeat.models.base import DenseFeatureNet
-from astrofeat.models.blocks import ACTIVATIONS, GIRB, GIRBConfig, make_divisible, softplus_score
+from astrofeat.models.blocks import ACTIVATIONS, GIRB, ConvNormAct, GIRBConfig, make_divisible, softplus_score
 
 DET_HEADS = ("conv", "girb", "s4place")
 
@@ -39,7 +39,10 @@ class LafeConfig:
     its projection's BN scale starts at 0, so the block starts as the identity and a trained ``conv``
     LAFE can start it, :meth:`LAFE.new_modules`) or ``"s4place"`` (not in the paper: with a stride-4 stem, a 1x1
     conv of the stem's map adds a logit offset to each pixel of its 4x4 cell, for the place of the keypoint
-    inside the 8x8 cell; zero-initialised, so a trained ``conv`` LAFE starts it unchanged)."""
+    inside the 8x8 cell; zero-initialised, so a trained ``conv`` LAFE starts it unchanged). ``desc_context``
+    (not in the paper): the descriptor head reads the stride-8 map plus a stride-16 context of it (3x3
+    depthwise stride 2, hard-swish, 1x1, BN, bilinear upsampling), so each cell's descriptor sees about twice
+    the image extent, for scale changes; the BN scale starts at 0, so a LAFE without it starts unchanged."""
 
     backbone: str = "mn3"
     desc_se: bool = False
@@ -52,6 +55,7 @@ class LafeConfig:
     stem_channels: int = 48
     det_head: str = "conv"
     det_expansion: int = 3
+    desc_context: bool = False
 
 
 def descriptor_girb(backbone: str, c_in: int, cfg: LafeConfig) -> GIRBConfig:
@@ -103,13 +107,19 @@ class LAFE(DenseFeatureNet):
             self.place4 = nn.Conv2d(c4, 16, 1)  # a logit offset per pixel of each 4x4 stride-4 cell
             nn.init.zeros_(self.place4.weight)
             nn.init.zeros_(self.place4.bias)  # starts as the conv head exactly
+        self.context = None
+        if cfg.desc_context:
+            self.context = nn.Sequential(ConvNormAct(c, c, 3, 2, groups=c, activation="hardswish"),
+                                         ConvNormAct(c, c, 1, activation="none"))
+            nn.init.zeros_(self.context[1][1].weight)  # the context starts switched off
         self.descriptor = nn.Sequential(GIRB(descriptor_girb(cfg.backbone, c, cfg)),
                                         nn.Conv2d(cfg.desc_channels, cfg.descriptor_dim, 1))
 
     def new_modules(self) -> tuple[str, ...]:
         """State-dict prefixes a ``train.init`` start may lack: modules of this config that start as the
         identity (``det_block`` with ``det_head="girb"``), so a LAFE without them starts the same function."""
-        return {"girb": ("det_block.",), "s4place": ("place4.",)}.get(self.config.det_head, ())
+        new = {"girb": ("det_block.",), "s4place": ("place4.",)}.get(self.config.det_head, ())
+        return new + (("context.",) if self.config.desc_context else ())
 
     def forward(self, x: torch.Tensor, raw: bool = False) -> dict[str, torch.Tensor]:
         self.check_input(x)
@@ -119,4 +129,7 @@ class LAFE(DenseFeatureNet):
         det_logits = F.pixel_shuffle(self.detector(self.det_block(f)), self.cell)  # (B, 64, h, w) -> (B, 1, 8h, 8w)
         if self.place4 is not None:
             det_logits = det_logits + F.pixel_shuffle(self.place4(f4), 4)
-        return self.output(self.descriptor(f), det_logits, softplus_score(det_logits), None, None, raw)
+        g = f
+        if self.context is not None:  # (B, C, H/16, W/16) -> (B, C, H/8, W/8), added to the head's input
+            g = f + F.interpolate(self.context(f), size=f.shape[-2:], mode="bilinear", align_corners=False)
+        return self.output(self.descriptor(g), det_logits, softplus_score(det_logits), None, None, raw)
