@@ -2,6 +2,7 @@
 guard, strict configs, the CLI. Runs on a tiny homography-pair dataset with exact flows."""
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -676,8 +677,24 @@ def test_head_transfer_prunes_the_descriptor_head_and_learns_the_old_descriptors
     assert torch.equal(new.descriptor[0].expand[0].weight, src["descriptor.0.expand.0.weight"][kept])
     assert torch.equal(new.descriptor[0].depthwise[0].weight, src["descriptor.0.depthwise.0.weight"][kept])
     assert torch.equal(new.descriptor[0].project[0].weight, src["descriptor.0.project.0.weight"][:, kept])
+    # the pruned head is the source's head with the dropped channels' projection columns set to zero
+    # (so the BN entries of the kept channels are the right ones)
+    dropped = np.setdiff1d(np.arange(6 * c_in), kept.numpy())
+    zeroed = copy.deepcopy(source)
+    with torch.no_grad():
+        zeroed.descriptor[0].project[0].weight[:, dropped] = 0.0
+        x = crops[:2]
+        assert not new.training
+        torch.testing.assert_close(new(x)["des"], zeroed(x)["des"], atol=1e-5, rtol=1e-4)
     with pytest.raises(ValueError, match="expansion must be"):
         head_transfer_model(source, 6, crops)
+    with pytest.raises(ValueError, match="expansion must be"):
+        head_transfer_model(source, 1, crops)
+    with pytest.raises(ValueError, match="eval mode"):
+        channel_importance(source.train(), crops)
+    source.eval()
+    with pytest.raises(ValueError, match="steps must be"):
+        transfer_head(source, bank, expansion=3, steps=0, progress=False)
     log: list = []
     net = transfer_head(source, bank, expansion=3, steps=60, batch=4, lr=3e-3, progress=False, log=log)
     assert log[-1][2] > log[0][2]  # mean cosine to the source's descriptors rises

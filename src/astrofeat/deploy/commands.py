@@ -100,7 +100,8 @@ def bench_cmd(
     count: int = typer.Option(8, help="images per measurement (the first is a warm-up)"),
     source_size: int = typer.Option(1024, help="side of the generated tiles on disk"),
     frame_format: str = typer.Option("pgm", help="file format of the generated tiles: pgm (uncompressed, as a "
-                                                 "camera frame) or png (the load stage then times a PNG decoder)"),
+                                                 "camera frame) or png (the load stage then times a PNG decoder); "
+                                                 "not used with --images"),
     repeats: int = typer.Option(5, help="round-robin runs of every measurement"),
     time_limit: float = typer.Option(30.0, help="seconds of timed work per measurement (at least 2 images)"),
     threshold: float = typer.Option(0.0, help="detection threshold (0: every method returns the full budget)"),
@@ -109,6 +110,10 @@ def bench_cmd(
     """Per-image time split (load, resize, inference, sparse extraction, save) and peak resident memory
     of feature extraction, each method in a fresh process, 1 thread and all threads (sec. V-C)."""
     from astrofeat.deploy.bench import BenchConfig, run_bench
+    from astrofeat.deploy.bench.plan import FRAME_FORMATS
+
+    if frame_format not in FRAME_FORMATS:
+        raise typer.BadParameter(f"--frame-format: one of {', '.join(FRAME_FORMATS)}, got {frame_format!r}")
 
     cfg = BenchConfig(size=size, threads=tuple(threads.split(",")), methods=tuple(m for m in methods.split(",") if m),
                       images=images, count=count, source_size=source_size, frame_format=frame_format, repeats=repeats, time_limit_s=time_limit,

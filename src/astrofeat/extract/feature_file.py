@@ -73,8 +73,8 @@ def _features_nbytes(features: Features) -> int:
 
 def _dataset(g, name: str, data: np.ndarray) -> None:
     """A contiguous dataset ``name`` in group ``g`` holding ``data``: through h5py's low-level calls, the same
-    file layout as ``g.create_dataset(name, data=data)`` in half its time (~0.4 ms per image saved when
-    extracting; the high-level call is kept for empty arrays)."""
+    file layout as ``g.create_dataset(name, data=data)`` in about half its time (0.3-0.4 ms per image saved
+    when extracting; the high-level call is kept for empty arrays)."""
     import h5py
 
     data = np.ascontiguousarray(data)

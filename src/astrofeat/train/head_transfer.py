@@ -2,7 +2,7 @@
 
 ``astrofeat head-transfer SOURCE --bank BANK --expansion 3 --out CKPT`` builds the LAFE of ``SOURCE``'s
 configuration with ``desc_expansion`` = ``expansion`` (the descriptor GIRB's hidden width
-``C_in * expansion``; the shipped LAFE has 6), copies every other weight, and starts the new head from the
+``C_in * expansion``; session 10's LAFE had 6, the shipped one since session 12 has 3), copies every other weight, and starts the new head from the
 old one's most important hidden channels (structured pruning): channel ``j`` of the expansion keeps its
 1x1 expansion row, both batch norms and its depthwise kernel, and its column of the projection. The
 importance of ``j`` is its mean absolute activation after the depthwise stage on bank crops times the norm
@@ -40,6 +40,9 @@ def channel_importance(source, images: torch.Tensor) -> torch.Tensor:
     """(C_exp,) importance of each hidden channel of ``source``'s descriptor GIRB on ``images`` (B, 1, H, W):
     mean |activation after the depthwise stage| x norm of the channel's column of the folded linear end."""
     girb = source.descriptor[0]
+    if source.training:
+        raise ValueError("channel_importance: put the source in eval mode (its batch norms would use and change "
+                         "batch statistics)")
     with torch.no_grad():
         f = source.backbone(images)
         act = girb.depthwise(girb.expand(f))  # (B, C_exp, h, w)
@@ -55,16 +58,17 @@ def head_transfer_model(source, expansion: int, images: torch.Tensor) -> tuple[n
     cfg = getattr(source, "config", None)
     if type(source).__name__ != "LAFE" or cfg is None:
         raise ValueError(f"head-transfer needs a LAFE, got {type(source).__name__}")
+    if getattr(cfg, "desc_context", False):
+        raise ValueError("head-transfer: the source has a descriptor context (desc_context); its head input is not "
+                         "the backbone's map, which this transfer regresses on")
     if cfg.desc_se:
         raise ValueError("head-transfer: the source's descriptor head has squeeze-excitation; pruning it is not "
                          "supported")
-    if not 1 <= expansion < cfg.desc_expansion:
-        raise ValueError(f"head-transfer: expansion must be in [1, {cfg.desc_expansion - 1}] (the source has "
-                         f"{cfg.desc_expansion}), got {expansion}")
+    if not 2 <= expansion < cfg.desc_expansion:
+        raise ValueError(f"head-transfer: expansion must be in [2, {cfg.desc_expansion - 1}] (below the source's "
+                         f"{cfg.desc_expansion}; 1 leaves no expansion conv), got {expansion}")
     new = build(source.arch_name, replace(cfg, desc_expansion=expansion))
     c_exp = new.descriptor[0].cfg.expanded_channels
-    if new.descriptor[0].cfg.in_channels == c_exp:
-        raise ValueError(f"head-transfer: expansion {expansion} leaves no expansion conv to prune")
     kept = torch.sort(torch.topk(channel_importance(source, images), c_exp).indices).values
     state = new.state_dict()
     for k, v in source.state_dict().items():
@@ -84,7 +88,7 @@ def head_transfer_model(source, expansion: int, images: torch.Tensor) -> tuple[n
             raise ValueError(f"head-transfer: {k} pruned to {tuple(state[k].shape)}, the new head needs "
                              f"{tuple(new.state_dict()[k].shape)}")
     new.load_state_dict(state)
-    return new, kept
+    return new.eval(), kept
 
 
 def _cosine_loss(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
@@ -92,7 +96,7 @@ def _cosine_loss(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
     return torch.mean(1.0 - (F.normalize(new, dim=1) * F.normalize(old, dim=1)).sum(dim=1))
 
 
-def transfer_head(source, bank: str | Path, expansion: int = 3, steps: int = 2000, batch: int = 16,
+def transfer_head(source, bank: str | Path, expansion: int = 3, steps: int = 3000, batch: int = 16,
                   lr: float = 1e-3, seed: int = 0, progress: bool = True, log: list | None = None) -> nn.Module:
     """Prune (:func:`head_transfer_model`, importance on 64 bank crops) and train the new descriptor head on
     the bank's crops (``image``, (N, 1, c, c) float16; Adam, cosine decay to 0.01 lr, the backbone and the

@@ -106,6 +106,8 @@ def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, 
 
 def bank_crops(images, n: int, rng: np.random.Generator) -> torch.Tensor:
     """(n, 1, c, c) float32: ``n`` distinct crops of the bank's ``image`` array drawn by ``rng`` (in index order)."""
+    if n < 1:
+        raise ValueError(f"batch must be at least 1 crop, got {n}")
     idx = np.sort(rng.choice(len(images), size=min(n, len(images)), replace=False))
     return torch.from_numpy(np.asarray(images[idx], np.float32))
 
@@ -117,6 +119,8 @@ def fit_part(network: nn.Module, part: nn.Module, draw, loss_of, rng: np.random.
     right with probability 1/2 (the bank's crops are the teacher's view; flips add variety for free).
     ``loss_of(x, logged)`` returns the loss and, when ``logged``, a tuple that ``log`` (if given) receives after
     the step number every 50 steps and at the last. Used by the stem and head transfers."""
+    if steps < 1:
+        raise ValueError(f"steps must be at least 1, got {steps}")
     for p in network.parameters():
         p.requires_grad_(False)
     for p in part.parameters():
