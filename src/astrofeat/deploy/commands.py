@@ -116,8 +116,8 @@ def bench_cmd(
         raise typer.BadParameter(f"--frame-format: one of {', '.join(FRAME_FORMATS)}, got {frame_format!r}")
 
     cfg = BenchConfig(size=size, threads=tuple(threads.split(",")), methods=tuple(m for m in methods.split(",") if m),
-                      images=images, count=count, source_size=source_size, frame_format=frame_format, repeats=repeats, time_limit_s=time_limit,
-                      threshold=threshold, exporter=exporter)
+                      images=images, count=count, source_size=source_size, frame_format=frame_format, repeats=repeats,
+                      time_limit_s=time_limit, threshold=threshold, exporter=exporter)
     res = run_bench(cfg, out, echo=lambda m: typer.echo(m, err=True))
     typer.echo(res.markdown)
     typer.echo(f"written: {res.paths['markdown']}, {res.paths['json']}")

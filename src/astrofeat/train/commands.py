@@ -139,7 +139,8 @@ def head_transfer_cmd(
     source: str = typer.Argument(..., help="a LAFE: shipped name (lafe, lafe-sm) or checkpoint folder"),
     bank: Path = typer.Option(..., "--bank", help="teacher bank whose crops train the head (`astrofeat distill-bank`)"),
     out: Path = typer.Option(..., "--out", help="checkpoint folder to write (for train.init or shipping)"),
-    expansion: int = typer.Option(3, "--expansion", help="the new descriptor GIRB's expansion, below the source's (session 10's lafe and lafe-sm: 6)"),
+    expansion: int = typer.Option(3, "--expansion", help="the new descriptor GIRB's expansion, below the "
+                                                         "source's (session 10's lafe and lafe-sm: 6)"),
     steps: int = typer.Option(3000, "--steps", help="optimiser steps"),
     batch: int = typer.Option(16, "--batch", help="crops per step"),
     lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate (cosine decay)"),

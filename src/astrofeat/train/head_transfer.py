@@ -2,13 +2,13 @@
 
 ``astrofeat head-transfer SOURCE --bank BANK --expansion 3 --out CKPT`` builds the LAFE of ``SOURCE``'s
 configuration with ``desc_expansion`` = ``expansion`` (the descriptor GIRB's hidden width
-``C_in * expansion``; session 10's LAFE had 6, the shipped one since session 12 has 3), copies every other weight, and starts the new head from the
-old one's most important hidden channels (structured pruning): channel ``j`` of the expansion keeps its
-1x1 expansion row, both batch norms and its depthwise kernel, and its column of the projection. The
-importance of ``j`` is its mean absolute activation after the depthwise stage on bank crops times the norm
-of its column in the head's linear end (projection, its batch norm and the final 1x1 conv folded into one
-``D x C_exp`` matrix), i.e. how much it moves the raw descriptor. Then only the head trains, the backbone
-frozen, to reproduce the old dense descriptors at every stride-8 cell:
+``C_in * expansion``; session 10's LAFE had 6, the shipped one since session 12 has 3), copies every other
+weight, and starts the new head from the old one's most important hidden channels (structured pruning):
+channel ``j`` of the expansion keeps its 1x1 expansion row, both batch norms and its depthwise kernel, and
+its column of the projection. The importance of ``j`` is its mean absolute activation after the depthwise
+stage on bank crops times the norm of its column in the head's linear end (projection, its batch norm and
+the final 1x1 conv folded into one ``D x C_exp`` matrix), i.e. how much it moves the raw descriptor. Then
+only the head trains, the backbone frozen, to reproduce the old dense descriptors at every stride-8 cell:
 
     L = mean over cells (1 - <d_new, d_old>)        d = des_raw / ||des_raw||, (B, D, H/8, W/8)
 
@@ -102,8 +102,8 @@ def transfer_head(source, bank: str | Path, expansion: int = 3, steps: int = 300
     the bank's crops (``image``, (N, 1, c, c) float16; Adam, cosine decay to 0.01 lr, the backbone and the
     detection head frozen and left bit-identical, BN statistics of the head fixed). Returns the new network in
     eval mode; ``log`` (if given) receives ``(step, loss, mean cosine)`` every 50 steps and at step 0."""
-    from astrofeat.train.stem_transfer import bank_crops, fit_part
-    from astrofeat.train.teacher_bank import open_bank
+    from astrofeat.train.stem_transfer import fit_part
+    from astrofeat.train.teacher_bank import bank_crops, open_bank
 
     images = open_bank(bank)[1]["image"]
     rng = np.random.default_rng(seed)

@@ -77,7 +77,7 @@ def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, 
     0.01 lr; the other weights frozen and left bit-identical). Returns the new network in eval mode;
     ``log`` (if given) receives ``(step, loss, relative error)`` every 50 steps, the relative error
     being ``||new - old|| / ||old||`` on that batch."""
-    from astrofeat.train.teacher_bank import open_bank
+    from astrofeat.train.teacher_bank import bank_crops, open_bank
 
     new, old = stem_transfer_model(source, stem_channels, stem)
     images = open_bank(bank)[1]["image"]
@@ -102,14 +102,6 @@ def transfer_stem(source, bank: str | Path, steps: int = 1500, batch: int = 16, 
     fit_part(new, trained, lambda: bank_crops(images, batch, rng), loss_of, rng, steps, lr, "stem transfer",
              progress, log)
     return new.eval()
-
-
-def bank_crops(images, n: int, rng: np.random.Generator) -> torch.Tensor:
-    """(n, 1, c, c) float32: ``n`` distinct crops of the bank's ``image`` array drawn by ``rng`` (in index order)."""
-    if n < 1:
-        raise ValueError(f"batch must be at least 1 crop, got {n}")
-    idx = np.sort(rng.choice(len(images), size=min(n, len(images)), replace=False))
-    return torch.from_numpy(np.asarray(images[idx], np.float32))
 
 
 def fit_part(network: nn.Module, part: nn.Module, draw, loss_of, rng: np.random.Generator, steps: int, lr: float,

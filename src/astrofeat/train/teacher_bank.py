@@ -189,6 +189,14 @@ def open_bank(root: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
     return manifest, arrays
 
 
+def bank_crops(images, n: int, rng: np.random.Generator) -> torch.Tensor:
+    """(n, 1, c, c) float32: ``n`` distinct crops of the bank's ``image`` array drawn by ``rng`` (in index order)."""
+    if n < 1:
+        raise ValueError(f"batch must be at least 1 crop, got {n}")
+    idx = np.sort(rng.choice(len(images), size=min(n, len(images)), replace=False))
+    return torch.from_numpy(np.asarray(images[idx], np.float32))
+
+
 class TeacherBankSet(Dataset):
     """Training samples from a complete teacher bank: ``set[m]`` for any sample number ``m >= 0`` returns
     ``dict(teacher (1, c, c), student (1, c, c) float32, cell_max (1, h, w) float32, cell_index (1, h, w)

@@ -169,7 +169,7 @@ def to_markdown(res: BenchResult) -> str:
              + f". ONNX Runtime {m['onnxruntime']}, OpenCV {m['opencv']}"
              + (f", torch {m['torch']}" if "torch" in m else "") + ".",
              f"{len(s['images'])} images ("
-             + (f"Moon-texture tiles {s['source_size']}^2, {s.get('frame_format', 'png').upper()}"
+             + (f"Moon-texture tiles {s['source_size']}^2, {s['frame_format'].upper()}"
                 if s["image_source"] is None
                 else f"from {s['image_source']}")
              + f" on disk, the first a warm-up), {s['repeats']} round-robin runs per method in fresh processes "
