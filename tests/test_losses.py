@@ -13,7 +13,7 @@ from astrofeat.losses import APLoss, DISKLoss, DISKLossConfig, DistillLoss, R2D2
 from astrofeat.losses.ap import exact_average_precision
 from astrofeat.losses.common import flow_targets, gathered_cosine, ring_offsets
 from astrofeat.losses.disk import (det_cells, detection_log_probability, match_log_probability, match_rewards,
-                                   reinforce_loss, sample_proposals)
+                                   correspondence_infonce, reinforce_loss, sample_proposals)
 from astrofeat.losses.distill import pool_teacher_descriptors
 from astrofeat.losses.r2d2 import cosim_loss, peaky_loss, sample_queries, warp_repeatability
 
@@ -404,6 +404,57 @@ def test_disk_loss_end_to_end_on_a_perfect_pair():
         DISKLossConfig(rho_fp=-0.25)
     with pytest.raises(ValueError, match="stride-1"):
         loss(dict(out1, des=unit_map(b, d, 3, 3, 0)), out2, flow, 0)
+
+
+def test_correspondence_infonce_is_low_for_matching_descriptors_and_trains_them_only():
+    d, h, w = 16, 10, 12
+    des_b = unit_map(1, d, h, w, 3)[0]
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    xy_b = torch.stack((xs.reshape(-1), ys.reshape(-1)), -1).float()
+    shift = torch.tensor([0.5, 0.0])  # bilinear: halfway between two pixels
+    flow = xy_b[:40] + shift
+    flow[-5:] = float("nan")  # no correspondence
+    flow[-6] = torch.tensor([w + 3.0, 0.0])  # outside image 2
+    sampled = F.normalize((des_b[:, ys.reshape(-1)[:40], xs.reshape(-1)[:40]]
+                           + des_b[:, ys.reshape(-1)[:40], (xs.reshape(-1)[:40] + 1).clamp_max(w - 1)]).t(), dim=-1)
+    matching = sampled.clone().requires_grad_()
+    low = correspondence_infonce(matching, flow, des_b, 256, 0.05)
+    unrelated = unit_map(1, d, 40, 1, 9)[0, :, :, 0].t()
+    high = correspondence_infonce(unrelated, flow, des_b, 256, 0.05)
+    assert float(low.detach()) < 0.05 < 1.0 < float(high)
+    low.backward()
+    assert torch.isfinite(matching.grad).all() and matching.grad[-6:].abs().sum() == 0  # unused rows: no gradient
+    few = correspondence_infonce(matching, flow, des_b, 3, 0.05, torch.Generator().manual_seed(0))
+    assert torch.isfinite(few)
+    none = correspondence_infonce(matching[:2], torch.full((2, 2), float("nan")), des_b, 256, 0.05)
+    assert float(none.detach()) == 0.0
+    # inside the DISK loss: an extra term, off by default (eq. 10 exactly)
+    b = 2
+    des = unit_map(b, d, h, w, 15)
+    outs = [dict(des=des.clone().requires_grad_(), det=torch.ones(b, 1, h, w), qlt=torch.ones(b, 1, h, w))
+            for _ in range(2)]
+    base, t0 = DISKLoss(DISKLossConfig(h=1))(outs[0], outs[1], identity_flow(b, h, w), 0,
+                                              torch.Generator().manual_seed(0))
+    both, t1 = DISKLoss(DISKLossConfig(h=1, nce_weight=0.5))(outs[0], outs[1], identity_flow(b, h, w), 0,
+                                                              torch.Generator().manual_seed(0))
+    assert "nce" not in t0 and 0 <= t1["nce"] < 1.0
+    assert float(both.detach()) == pytest.approx(float(base.detach()) + 0.5 * t1["nce"], rel=1e-5, abs=1e-6)
+    with pytest.raises(ValueError, match="nce_temperature"):
+        DISKLossConfig(nce_temperature=0)
+    # descriptor-only: no REINFORCE, the detection map held near a reference's
+    only = DISKLoss(DISKLossConfig(h=1, nce_weight=1.0, reinforce_weight=0.0, anchor_weight=10.0))
+    det = torch.full((b, 1, h, w), 0.5, requires_grad=True)
+    outs = [dict(o, det=det) for o in outs]
+    ref = torch.cat([det.detach(), det.detach()]) + 0.1
+    total, t2 = only(outs[0], outs[1], identity_flow(b, h, w), 0, torch.Generator().manual_seed(0), reference=ref)
+    assert t2["anchor"] == pytest.approx(0.01, rel=1e-4)
+    assert float(total.detach()) == pytest.approx(t2["nce"] + 10.0 * 0.01, rel=1e-4)
+    total.backward()
+    assert_close(det.grad, torch.full_like(det, -2 * 10.0 * 0.1 * 2 / (2 * b * h * w)), atol=1e-7)
+    with pytest.raises(ValueError, match="reference"):
+        only(outs[0], outs[1], identity_flow(b, h, w), 0)
+    with pytest.raises(ValueError, match="nothing trains"):
+        DISKLossConfig(reinforce_weight=0.0)
 
 
 def test_det_cells_ignores_partial_cells():

@@ -777,3 +777,28 @@ def test_scale_match_tool_scores_a_resized_copy():
     half, rep_half = tool.scale_scores(ex, [image], 0.5)
     assert same == pytest.approx(1.0) and rep_same == pytest.approx(1.0)
     assert 0.0 < half < same and 0.0 < rep_half < 1.0
+
+
+def test_descriptor_only_fine_tuning_holds_the_detections_near_the_start(tiny, tmp_path):
+    """loss.config.reinforce_weight=0 + anchor_weight: the InfoNCE term trains, the frozen start's
+    detection maps anchor the run (docs/losses.md), and the anchor needs train.init."""
+    from astrofeat.models.registry import build, save_checkpoint
+
+    narrow = {"down": [8, 8, 8, 8, 8], "up": [8, 8, 8], "descriptor_dim": 16}
+    torch.manual_seed(3)
+    save_checkpoint(build("hafe-disk", narrow), tmp_path / "start")
+    extra = {**{f"model.config.{k}": str(v).replace(" ", "") for k, v in narrow.items()},
+             "loss.config.nce_weight": 1.0, "loss.config.reinforce_weight": 0.0, "loss.config.anchor_weight": 100.0}
+    with pytest.raises(ValueError, match="set train.init"):
+        Trainer(config(tiny, "hafe-disk", "disk", steps=4, **extra), tmp_path / "r0")
+    trainer = Trainer(config(tiny, "hafe-disk", "disk", steps=4, **extra, **{"train.init": tmp_path / "start"}),
+                      tmp_path / "run")
+    trainer.fit()
+    rows = list(csv.DictReader(open(tmp_path / "run" / "train.csv")))
+    assert len(rows) == 4 and float(rows[0]["anchor"]) == 0.0  # step 1: the network is its start
+    assert all(float(r["nce"]) > 0 for r in rows) and float(rows[-1]["anchor"]) > 0
+    torch.manual_seed(3)
+    start = build("hafe-disk", narrow)
+    for k, v in start.state_dict().items():
+        assert torch.equal(trainer.reference.state_dict()[k], v), k  # frozen: still the start
+        assert not trainer.reference.state_dict(keep_vars=True)[k].requires_grad

@@ -30,6 +30,22 @@ gradient ``-Σ_j P_ij R_ij ∇ log P(i|K_A)``. Sums run over a pair's features; 
 over the pairs of the batch (Adam is insensitive to the overall scale; λ_kp keeps its DISK meaning
 per feature).
 
+Descriptor term (``nce_weight > 0``; not part of the paper's loss): the REINFORCE reward reaches a
+descriptor only through matches among the sampled features, a weak signal where the light changes and
+few of them match. The term adds ``nce_weight * L_NCE`` with, per pair, up to ``nce_points`` accepted
+image-1 features ``i`` whose true location ``x_i`` (the flow) lies in image 2,
+
+    L_NCE = mean_i -log softmax_k(<d1_i, d2(x_k)> / T)[i],
+
+``d2(x)`` image 2's unit descriptor map sampled bilinearly at ``x`` (the symmetric cross-entropy of
+the ``n x n`` logits, image 2 to 1 as well): each descriptor must be nearer its own correspondence than
+any other feature's. It trains the descriptors only (the sampled positions carry no gradient).
+
+Descriptor-only fine-tuning (``reinforce_weight = 0``, ``anchor_weight > 0``): eq. 10 is weighed by
+``reinforce_weight`` and the detection map is held near ``K_0``, that of the network the run started
+from (the trainer passes it as ``reference``), by ``anchor_weight * mean_px (K - K_0)^2`` over both
+images, so that a descriptor term can adapt the shared U-Net without moving the keypoints.
+
 Penalty ramp: with ``penalty_ramp_steps > 0`` both penalties (``rho_fp`` and ``lambda_kp``) grow
 linearly from 0 to their values over that many steps, as the original DISK eases them in so that
 the network first learns to match before it is taught to be selective.
@@ -57,6 +73,14 @@ class DISKLossConfig:
     epsilon: float = 3.82  # a match is correct within this many px of the true location
     lambda_kp: float = 0.001  # weight of the keypoint regulariser L_KP (eq. 10)
     penalty_ramp_steps: int = 0  # rho_fp and lambda_kp ramp linearly from 0 over this many steps (0: none)
+    # Optional descriptor term (not in the paper; 0 = eq. 10 exactly): InfoNCE at the true locations, below
+    nce_weight: float = 0.0
+    nce_temperature: float = 0.05
+    nce_points: int = 256  # most accepted image-1 features per pair that the term uses
+    # Fine-tuning for the descriptors alone (not in the paper): L_RE + λ_kp L_KP weighed by reinforce_weight, and
+    # the detection map held near that of the run's start (train.init) with weight anchor_weight, below
+    reinforce_weight: float = 1.0
+    anchor_weight: float = 0.0
 
     def __post_init__(self) -> None:
         checks = [
@@ -68,6 +92,13 @@ class DISKLossConfig:
             (self.epsilon > 0, "epsilon must be > 0"),
             (self.lambda_kp >= 0, "lambda_kp must be >= 0"),
             (self.penalty_ramp_steps >= 0, "penalty_ramp_steps must be >= 0"),
+            (self.nce_weight >= 0, "nce_weight must be >= 0"),
+            (self.nce_temperature > 0, "nce_temperature must be > 0"),
+            (self.nce_points >= 2, "nce_points must be >= 2"),
+            (self.reinforce_weight >= 0, "reinforce_weight must be >= 0"),
+            (self.anchor_weight >= 0, "anchor_weight must be >= 0"),
+            (self.reinforce_weight > 0 or self.nce_weight > 0, "reinforce_weight and nce_weight are both 0: "
+                                                               "nothing trains the descriptors"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -200,7 +231,8 @@ class DISKLoss(nn.Module):
         self.config = config if config is not None else DISKLossConfig()
 
     def forward(self, out1: Mapping[str, Tensor], out2: Mapping[str, Tensor], aflow: Tensor, step: int,
-                generator: torch.Generator | None = None) -> tuple[Tensor, dict[str, float]]:
+                generator: torch.Generator | None = None, reference: Tensor | None = None
+                ) -> tuple[Tensor, dict[str, float]]:
         """Total loss (scalar tensor) and its terms (floats, for logging).
 
         Args:
@@ -209,6 +241,8 @@ class DISKLoss(nn.Module):
             aflow: ``(B, H, W, 2)`` float, position in image 2 of each image-1 pixel, NaN where none.
             step: training step, for the penalty ramp.
             generator: random source of the feature sampling.
+            reference: ``(2B, 1, H, W)`` detection maps of the start network on images 1 then 2 (needed
+                when ``anchor_weight > 0``, ignored otherwise).
 
         Terms: ``total``, ``reinforce`` and ``keypoint`` (mean per pair, ``keypoint`` unweighted),
         ``n_proposals`` and ``n_accepted`` (mean per image), ``expected_reward`` (``Σ P R`` per pair),
@@ -232,7 +266,7 @@ class DISKLoss(nn.Module):
             prop2 = sample_proposals(det2, c.h, generator)
             # gather every accepted feature's descriptor at once (one backward scatter per map), then split by pair
             feats1, feats2 = _accepted(prop1, des1), _accepted(prop2, des2)
-            l_re, l_kp, reward, n_correct, n_matches = [], [], 0.0, 0, 0
+            l_re, l_kp, l_nce, reward, n_correct, n_matches = [], [], [], 0.0, 0, 0
             for b in range(det1.shape[0]):
                 (xy_a, logp_a, d_a), (xy_b, logp_b, d_b) = feats1[b], feats2[b]
                 l_kp.append(logp_a.sum() + logp_b.sum())
@@ -243,12 +277,26 @@ class DISKLoss(nn.Module):
                 rewards = match_rewards(flow_a, xy_b, c.rho_tp, rho_fp, c.epsilon)
                 loss_b, weight = reinforce_loss(d_a, d_b, logp_a, logp_b, rewards, c.theta_M)
                 l_re.append(loss_b)
+                if c.nce_weight > 0:
+                    l_nce.append(correspondence_infonce(d_a, flow_a, des2[b], c.nce_points, c.nce_temperature,
+                                                        generator))
                 reward += float((weight * rewards).sum())
                 correct, matched = _mutual_nn_precision(d_a.detach(), d_b.detach(), flow_a, xy_b, c.epsilon)
                 n_correct, n_matches = n_correct + correct, n_matches + matched
             l_re_t = torch.stack(l_re).mean()
             l_kp_t = torch.stack(l_kp).mean()
-            total = l_re_t + lambda_kp * l_kp_t
+            total = c.reinforce_weight * (l_re_t + lambda_kp * l_kp_t)
+            l_nce_t = torch.stack(l_nce).mean() if l_nce else total.new_zeros(())
+            if c.nce_weight > 0:
+                total = total + c.nce_weight * l_nce_t
+            if c.anchor_weight > 0:
+                if reference is None or reference.shape != (2 * det1.shape[0], *det1.shape[1:]):
+                    raise ValueError("DISKLoss: anchor_weight > 0 needs reference, the start network's detection "
+                                     f"maps of shape {(2 * det1.shape[0], *det1.shape[1:])} (got "
+                                     f"{None if reference is None else tuple(reference.shape)})")
+                det = loss_dtype(torch.cat([det1, det2]))
+                l_anchor_t = (det - loss_dtype(reference).detach()).pow(2).mean()
+                total = total + c.anchor_weight * l_anchor_t
 
         n_img = det1.shape[0]
         terms = {
@@ -263,7 +311,42 @@ class DISKLoss(nn.Module):
             "rho_fp": rho_fp,
             "lambda_kp": lambda_kp,
         }
+        if c.nce_weight > 0:
+            terms["nce"] = float(l_nce_t.detach())
+        if c.anchor_weight > 0:
+            terms["anchor"] = float(l_anchor_t.detach())
         return total, terms
+
+
+def correspondence_infonce(d_a: Tensor, flow_a: Tensor, des_b: Tensor, n_max: int, temperature: float,
+                           generator: torch.Generator | None = None) -> Tensor:
+    """The descriptor term ``L_NCE`` of one pair (module docstring).
+
+    Args:
+        d_a: ``(n, D)`` unit descriptors of image 1's accepted features.
+        flow_a: ``(n, 2)`` their true ``(x, y)`` in image 2, NaN where none.
+        des_b: ``(D, H, W)`` image 2's descriptor map (any norm; sampled, then normalised).
+        n_max: most features used (a random subset beyond it).
+        temperature: ``T``.
+
+    Returns a scalar: 0 (with a graph) when fewer than 2 features have a location inside image 2.
+    """
+    _, height, width = des_b.shape
+    ok = torch.isfinite(flow_a).all(-1)
+    ok &= (flow_a[:, 0] >= 0) & (flow_a[:, 0] <= width - 1) & (flow_a[:, 1] >= 0) & (flow_a[:, 1] <= height - 1)
+    idx = ok.nonzero(as_tuple=True)[0]
+    if idx.numel() < 2:
+        return d_a.sum() * 0.0 + des_b.sum() * 0.0
+    if idx.numel() > n_max:
+        gdev = generator.device if generator is not None else idx.device
+        idx = idx[torch.randperm(idx.numel(), generator=generator, device=gdev)[:n_max].to(idx.device)]
+    xy = flow_a[idx].to(torch.float32)
+    grid = torch.stack([2 * xy[:, 0] / max(width - 1, 1) - 1, 2 * xy[:, 1] / max(height - 1, 1) - 1], -1)
+    t = F.grid_sample(loss_dtype(des_b)[None], grid[None, None], mode="bilinear", align_corners=True)[0, :, 0]
+    t = F.normalize(t.t(), dim=-1)  # (n, D)
+    logits = d_a[idx] @ t.t() / temperature
+    target = torch.arange(idx.numel(), device=logits.device)
+    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.t(), target))
 
 
 def _accepted(prop: Proposals, des: Tensor) -> list[tuple[Tensor, Tensor, Tensor]]:

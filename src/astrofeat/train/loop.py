@@ -104,6 +104,7 @@ class Trainer:
         if rt.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.loss = build_loss(cfg).to(self.device)
+        self.reference = self._reference(cfg)
         self.teacher, self.teacher_sha256 = None, None
         if cfg.loss.name == "distill":
             self.teacher = load(cfg.distill.teacher, device=self.device).eval()
@@ -272,6 +273,26 @@ class Trainer:
 
     # ------------------------------------------------------------------ steps
 
+    def _reference(self, cfg):
+        """The frozen start network (``train.init``) whose detection maps a DISK ``anchor_weight`` holds
+        the run near; read again on a resume, so the anchor stays where the run began. None when unused."""
+        if float(getattr(self.loss.config, "anchor_weight", 0.0) or 0.0) <= 0:
+            return None
+        if not cfg.train.init:
+            raise ValueError("loss.config.anchor_weight > 0 holds the detections near the start network's: "
+                             "set train.init to it")
+        from astrofeat.models.registry import load
+
+        ref = load(cfg.train.init, device=self.device).eval()
+        if ref.arch_name != self.model.arch_name:
+            raise ValueError(f"loss.config.anchor_weight: train.init {cfg.train.init} holds a {ref.arch_name}, "
+                             f"not a {self.model.arch_name}")
+        for p in ref.parameters():
+            p.requires_grad_(False)
+        if self.cfg.runtime.channels_last:
+            ref = ref.to(memory_format=torch.channels_last)
+        return ref
+
     def _forward_loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
         t = self.step
         if self.teacher is None:
@@ -279,10 +300,14 @@ class Trainer:
             aflow = batch["aflow"].to(self.device, non_blocking=True)
             with self._autocast():
                 out = self.net(x)
+            reference = None
+            if self.reference is not None:
+                with torch.no_grad(), self._autocast():
+                    reference = self.reference(x)["det"]
             b = aflow.shape[0]
             out1 = {k: v[:b] for k, v in out.items()}
             out2 = {k: v[b:] for k, v in out.items()}
-            return call_loss(self.loss, out1, out2, aflow, step=t, generator=self.generator)
+            return call_loss(self.loss, out1, out2, aflow, step=t, generator=self.generator, reference=reference)
         if "cell_des" in batch:  # a teacher bank: the teacher's cell targets were computed beforehand
             t_out = {k: batch[k].to(self.device, non_blocking=True) for k in CELL_TARGET_KEYS}
         else:

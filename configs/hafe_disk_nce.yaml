@@ -1,0 +1,56 @@
+# HAFE-DISK: the shipped hafe-disk (disk-orig + 100 steps of configs/hafe_disk_ft.yaml) fine-tuned further with
+# the DISK loss plus a descriptor InfoNCE term at the true locations (loss.config.nce_*, docs/losses.md), which
+# gives the descriptors a direct signal on the light-changing pairs where few sampled features match.
+# Development bodies only (procedural, Bennu, Itokawa, KW4 Alpha, Psyche; never Eros or 67P).
+#   astrofeat train configs/hafe_disk_nce.yaml --out runs/hafe_disk_nce
+name: hafe-disk-nce
+model:
+  name: hafe-disk
+loss:
+  name: disk
+  config:
+    rho_tp: 1.0
+    rho_fp: 0.0154
+    h: 8
+    theta_M: 20.0
+    epsilon: 3.82
+    lambda_kp: 0.001
+    penalty_ramp_steps: 0
+    nce_weight: 1.0
+    nce_temperature: 0.05
+    nce_points: 256
+data:
+  datasets:
+  - /work/data/train_proc16
+  - /work/data/train_bennu
+  - /work/data/train_itokawa
+  - /work/data/train_kw4alpha
+  - /work/data/train_psyche
+  crop: 160
+  val_crop: 512
+  val_max: 16
+  homography_pairs: true
+  workers: 1
+  augment:
+    min_edge: 256
+    max_edge: 1024
+    noise: 0.0
+    gain: 1.2
+    rotation_deg: 20.0
+    projection: 0.20
+train:
+  init: hafe-disk
+  steps: 1000
+  batch: 4
+  lr: 3.0e-5
+  weight_decay: 1.0e-8
+  grad_clip: 2.0
+  seed: 0
+  val_every: 200
+  checkpoint_every: 50
+  log_every: 10
+runtime:
+  device: cpu
+  bf16: auto           # on only where the CPU has bf16 units (AMX, AVX512-BF16); emulated bf16 is ~7x slower
+  channels_last: true
+  threads: 1
