@@ -1,6 +1,7 @@
-# HAFE-DISK: the shipped hafe-disk (disk-orig + 100 steps of configs/hafe_disk_ft.yaml) fine-tuned further with
-# the DISK loss plus a descriptor InfoNCE term at the true locations (loss.config.nce_*, docs/losses.md), which
-# gives the descriptors a direct signal on the light-changing pairs where few sampled features match.
+# HAFE-DISK for light changes (issue 14, session 13): from disk-orig + 100 steps of configs/hafe_disk_ft.yaml
+# (checkpoints/hafe_disk_ft_s100), the DISK loss plus a descriptor InfoNCE term at the true locations
+# (loss.config.nce_*, docs/losses.md), which gives the descriptors a direct signal on the light-changing pairs
+# where few sampled features match, with the detection maps anchored to the start's (docs/training.md).
 # Development bodies only (procedural, Bennu, Itokawa, KW4 Alpha, Psyche; never Eros or 67P).
 #   astrofeat train configs/hafe_disk_nce.yaml --out runs/hafe_disk_nce
 name: hafe-disk-nce
@@ -19,6 +20,8 @@ loss:
     nce_weight: 1.0
     nce_temperature: 0.05
     nce_points: 256
+    reinforce_weight: 1.0
+    anchor_weight: 1000.0   # detection maps held near train.init's: eq. 10 alone moved them and lost the same-Sun pairs
 data:
   datasets:
   - /work/data/train_proc16
@@ -39,8 +42,8 @@ data:
     rotation_deg: 20.0
     projection: 0.20
 train:
-  init: hafe-disk
-  steps: 1000
+  init: checkpoints/hafe_disk_ft_s100   # the hafe-disk shipped until session 13 (disk-orig + 100 steps)
+  steps: 400
   batch: 4
   lr: 3.0e-5
   weight_decay: 1.0e-8

@@ -802,3 +802,13 @@ def test_descriptor_only_fine_tuning_holds_the_detections_near_the_start(tiny, t
     for k, v in start.state_dict().items():
         assert torch.equal(trainer.reference.state_dict()[k], v), k  # frozen: still the start
         assert not trainer.reference.state_dict(keep_vars=True)[k].requires_grad
+
+
+def test_light_fine_tuning_config_loads_and_starts_from_a_committed_checkpoint():
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_train_config(root / "configs" / "hafe_disk_nce.yaml")
+    cfg.check()
+    assert cfg.loss.config["nce_weight"] > 0 and cfg.loss.config["anchor_weight"] > 0
+    assert (root / cfg.train.init / "model.safetensors").is_file()  # a path, not a shipped name that moves on
+    for body in ("eros", "67p", "churyumov"):
+        assert body not in str(cfg.data).lower()

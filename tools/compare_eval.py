@@ -5,7 +5,7 @@
 For each subset (same / easy / hard with ``subsets.rule=light3``) and method: the mean M-Score (%), the
 pose failures, and against ``--base`` (evaluated on the same pairs in any of the directories) the ratio
 of mean M-Scores and the paired per-pair difference, mean +- standard error. A method name that occurs
-in several directories is labelled ``DIR:METHOD``; the directories must cover the same dataset.
+in several directories is labelled ``DIR:METHOD`` (the base is then the first directory's); the directories must cover the same dataset.
 """
 from __future__ import annotations
 
@@ -28,10 +28,11 @@ def read(dirs: list[Path]) -> dict[str, dict[str, dict]]:
         for r in csv.DictReader(open(path, newline="")):
             per_dir[d][r["method"]][r["pair"]] = r
     counts = Counter(m for methods in per_dir.values() for m in methods)
+    names_unique = len({d.name for d in dirs}) == len(dirs)
     out = {}
     for d, methods in per_dir.items():
         for m, rows in methods.items():
-            out[m if counts[m] == 1 else f"{d.name}:{m}"] = rows
+            out[m if counts[m] == 1 else f"{d.name if names_unique else d}:{m}"] = rows
     return out
 
 
@@ -41,6 +42,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--base", default="disk-orig", help="the method the others are compared with")
     args = ap.parse_args(argv)
     methods = read(args.dirs)
+    if args.base not in methods:  # evaluated in several directories: the first one's
+        args.base = next((k for k in methods if k.endswith(":" + args.base)), args.base)
     if args.base not in methods:
         sys.exit(f"--base {args.base}: not among the methods {sorted(methods)}")
     base = methods[args.base]

@@ -32,14 +32,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="run directory of `astrofeat train --out`")
     ap.add_argument("name", help="shipped name, e.g. lafe")
-    ap.add_argument("--checkpoint", default="best", choices=["best", "best_mscore", "last"])
+    ap.add_argument("--checkpoint", default="best",
+                    help="subdirectory of RUN: best, best_mscore, last, or a kept copy such as snap/step_200")
     ap.add_argument("--eval-md", type=Path, help="markdown of the held-out evaluation for the card")
     ap.add_argument("--notes", default="", help="free text for the card's Notes section")
     ap.add_argument("--hardware-note", default="1 torch thread", help="appended to the recorded hardware")
     ap.add_argument("--render-file", type=Path, help="text file, one render command per line (default: RENDER)")
+    ap.add_argument("--start-note", default="", help="what train.init was, when its name alone does not say")
     ap.add_argument("--teacher", default="hafe-r2d2 (shipped)", help="teacher description for students")
     args = ap.parse_args()
 
+    if not (args.run / args.checkpoint / "model.safetensors").is_file():
+        ap.error(f"--checkpoint {args.checkpoint}: {args.run / args.checkpoint} holds no model.safetensors")
     render = args.render_file.read_text().splitlines() if args.render_file else RENDER
     bodies = "see the render commands" if args.render_file else BODIES
     model = load_checkpoint(args.run / args.checkpoint)
@@ -53,7 +57,7 @@ def main() -> None:
     if init:
         from astrofeat.models.peers import WEIGHTS
 
-        start = {"init": init, **(WEIGHTS[init].provenance() if init in WEIGHTS else {})}
+        start = {"init": args.start_note or init, **(WEIGHTS[init].provenance() if init in WEIGHTS else {})}
         meta["data"]["start_weights"] = start
     meta["notes"] = args.notes
     dest = SHIPPED_DIR / args.name
@@ -81,7 +85,7 @@ def main() -> None:
     if start:
         what = (f"the pretrained peer `{init}`: {start['source']}; file `{start['file']}` of the "
                 f"{start['distribution']} {start['version']} wheel, licence {start['licence']}, sha256 "
-                f"`{start['sha256']}`" if "sha256" in start else f"`{init}`")
+                f"`{start['sha256']}`" if "sha256" in start else (args.start_note or f"`{init}`"))
         lines.append(f"- start weights (`train.init`): {what}")
     lines += ["", "## Validation during training (deterministic val crops of the training datasets' val split)", ""]
     if val:
