@@ -802,6 +802,12 @@ def test_descriptor_only_fine_tuning_holds_the_detections_near_the_start(tiny, t
     for k, v in start.state_dict().items():
         assert torch.equal(trainer.reference.state_dict()[k], v), k  # frozen: still the start
         assert not trainer.reference.state_dict(keep_vars=True)[k].requires_grad
+    # a resume refuses a start whose weights changed since (the anchor would move)
+    torch.manual_seed(4)
+    save_checkpoint(build("hafe-disk", narrow), tmp_path / "start")
+    cfg = config(tiny, "hafe-disk", "disk", steps=6, **extra, **{"train.init": tmp_path / "start"})
+    with pytest.raises(ValueError, match="other weights than the run's detection anchor"):
+        Trainer(cfg, tmp_path / "run", resume=True)
 
 
 def test_light_fine_tuning_config_loads_and_starts_from_a_committed_checkpoint():

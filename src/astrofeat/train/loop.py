@@ -105,6 +105,7 @@ class Trainer:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.loss = build_loss(cfg).to(self.device)
         self.reference = self._reference(cfg)
+        self.reference_sha256 = weights_fingerprint(self.reference) if self.reference is not None else None
         self.teacher, self.teacher_sha256 = None, None
         if cfg.loss.name == "distill":
             self.teacher = load(cfg.distill.teacher, device=self.device).eval()
@@ -234,7 +235,7 @@ class Trainer:
     def _state_doc(self) -> dict:
         return {"step": self.step, "skipped": self.skipped, "best": self.best, "best_mscore": self.best_mscore,
                 "wall_time_s": self.wall_time, "world_size": self.world_size, "config": to_dict(self.cfg),
-                "teacher_sha256": self.teacher_sha256}
+                "teacher_sha256": self.teacher_sha256, "reference_sha256": self.reference_sha256}
 
     def save(self) -> None:
         """Write ``last/`` (weights, meta, trainer state) atomically; rank 0 only."""
@@ -262,6 +263,11 @@ class Trainer:
         doc, tensors = load_trainer_state(self.out / "last")
         path = self.out / "last" / STATE_FILE
         check_resumable(doc, path, self.cfg, self.teacher_sha256, self.world_size)
+        saved = doc.get("reference_sha256")  # the anchor's start network (a shipped name can move on)
+        if saved and self.reference_sha256 and saved != self.reference_sha256:
+            raise ValueError(f"{path}: train.init {self.cfg.train.init} now has other weights than the run's "
+                             f"detection anchor started from (sha256 {self.reference_sha256[:12]}... vs "
+                             f"{saved[:12]}...); restore those weights or start a new --out")
         self.model.load_state_dict(tensors["model"])
         self.loss.load_state_dict(tensors["loss"])
         self.optimizer.load_state_dict(tensors["optimizer"])  # moves moments to the parameters' device
