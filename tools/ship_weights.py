@@ -57,7 +57,8 @@ def main() -> None:
     if init:
         from astrofeat.models.peers import WEIGHTS
 
-        start = {"init": args.start_note or init, **(WEIGHTS[init].provenance() if init in WEIGHTS else {})}
+        start = {"init": init, **(WEIGHTS[init].provenance() if init in WEIGHTS else {}),
+                 **({"description": args.start_note} if args.start_note else {})}
         meta["data"]["start_weights"] = start
     meta["notes"] = args.notes
     dest = SHIPPED_DIR / args.name

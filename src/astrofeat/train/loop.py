@@ -82,7 +82,7 @@ class Trainer:
         self.wall_time = 0.0
         self.datasets_used: list[str] = []
 
-        from astrofeat.models.registry import build, load, weights_fingerprint
+        from astrofeat.models.registry import build, load
 
         torch.manual_seed(cfg.train.seed)
         self.model = build(cfg.model.name, cfg.model.config)
@@ -104,18 +104,12 @@ class Trainer:
         if rt.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.loss = build_loss(cfg).to(self.device)
-        self.reference = self._reference(cfg)
-        self.reference_sha256 = weights_fingerprint(self.reference) if self.reference is not None else None
+        self.reference, self.reference_sha256 = self._reference(cfg)
         self.teacher, self.teacher_sha256 = None, None
         if cfg.loss.name == "distill":
-            self.teacher = load(cfg.distill.teacher, device=self.device).eval()
-            for p in self.teacher.parameters():
-                p.requires_grad_(False)
             # a resume must distil from the same weights, not just the same path (a run directory's
             # last/ moves on when its training continues)
-            self.teacher_sha256 = weights_fingerprint(self.teacher)
-            if rt.channels_last:
-                self.teacher = self.teacher.to(memory_format=torch.channels_last)
+            self.teacher, self.teacher_sha256 = self._frozen(cfg.distill.teacher)
         params = list(self.model.parameters()) + list(self.loss.parameters())
         self.optimizer = torch.optim.Adam(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
         self.net = self.model
@@ -262,12 +256,7 @@ class Trainer:
     def _load_state(self) -> None:
         doc, tensors = load_trainer_state(self.out / "last")
         path = self.out / "last" / STATE_FILE
-        check_resumable(doc, path, self.cfg, self.teacher_sha256, self.world_size)
-        saved = doc.get("reference_sha256")  # the anchor's start network (a shipped name can move on)
-        if saved and self.reference_sha256 and saved != self.reference_sha256:
-            raise ValueError(f"{path}: train.init {self.cfg.train.init} now has other weights than the run's "
-                             f"detection anchor started from (sha256 {self.reference_sha256[:12]}... vs "
-                             f"{saved[:12]}...); restore those weights or start a new --out")
+        check_resumable(doc, path, self.cfg, self.teacher_sha256, self.world_size, self.reference_sha256)
         self.model.load_state_dict(tensors["model"])
         self.loss.load_state_dict(tensors["loss"])
         self.optimizer.load_state_dict(tensors["optimizer"])  # moves moments to the parameters' device
@@ -279,25 +268,33 @@ class Trainer:
 
     # ------------------------------------------------------------------ steps
 
+    def _frozen(self, name: str):
+        """``(network, weights sha256)``: ``name`` loaded in eval mode without gradients, for a teacher or
+        an anchor; the fingerprint lets a resume refuse a name whose weights changed since."""
+        from astrofeat.models.registry import load, weights_fingerprint
+
+        net = load(name, device=self.device).eval()
+        for p in net.parameters():
+            p.requires_grad_(False)
+        sha = weights_fingerprint(net)
+        if self.cfg.runtime.channels_last:
+            net = net.to(memory_format=torch.channels_last)
+        return net, sha
+
     def _reference(self, cfg):
         """The frozen start network (``train.init``) whose detection maps a DISK ``anchor_weight`` holds
-        the run near; read again on a resume, so the anchor stays where the run began. None when unused."""
+        the run near, and its fingerprint; read again on a resume, so the anchor stays where the run began.
+        ``(None, None)`` when unused."""
         if float(getattr(self.loss.config, "anchor_weight", 0.0) or 0.0) <= 0:
-            return None
+            return None, None
         if not cfg.train.init:
             raise ValueError("loss.config.anchor_weight > 0 holds the detections near the start network's: "
                              "set train.init to it")
-        from astrofeat.models.registry import load
-
-        ref = load(cfg.train.init, device=self.device).eval()
+        ref, sha = self._frozen(cfg.train.init)
         if ref.arch_name != self.model.arch_name:
             raise ValueError(f"loss.config.anchor_weight: train.init {cfg.train.init} holds a {ref.arch_name}, "
                              f"not a {self.model.arch_name}")
-        for p in ref.parameters():
-            p.requires_grad_(False)
-        if self.cfg.runtime.channels_last:
-            ref = ref.to(memory_format=torch.channels_last)
-        return ref
+        return ref, sha
 
     def _forward_loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
         t = self.step

@@ -127,9 +127,11 @@ def _added_at_default(saved: dict, cfg, key: str) -> bool:
     return getattr(parent, parts[-1]) == default
 
 
-def check_resumable(doc: dict, path: Path, cfg, teacher_sha256: str | None, world_size: int) -> None:
+def check_resumable(doc: dict, path: Path, cfg, teacher_sha256: str | None, world_size: int,
+                    reference_sha256: str | None = None) -> None:
     """Raise ``ValueError`` naming ``path`` unless the saved state ``doc`` may be resumed with config
-    ``cfg`` (equal up to :data:`RESUMABLE_CHANGES`), the same teacher weights and the same world size."""
+    ``cfg`` (equal up to :data:`RESUMABLE_CHANGES`), the same teacher weights, the same weights of a DISK
+    anchor's start network (``train.init``; a shipped name can move on) and the same world size."""
     now = json.loads(json.dumps(to_dict(cfg), default=str))  # as saved: tuples become lists
     diffs = [k for k in config_differences(doc["config"], now)
              if not any(k == p or (p.endswith(".") and k.startswith(p)) for p in RESUMABLE_CHANGES)
@@ -142,5 +144,10 @@ def check_resumable(doc: dict, path: Path, cfg, teacher_sha256: str | None, worl
         raise ValueError(f"{path}: the teacher {cfg.distill.teacher} now has other weights than the run "
                          f"was distilled from (sha256 {teacher_sha256[:12]}... vs {saved[:12]}...); "
                          "restore that teacher or start a new --out")
+    saved = doc.get("reference_sha256")
+    if saved and reference_sha256 and saved != reference_sha256:
+        raise ValueError(f"{path}: train.init {cfg.train.init} now has other weights than the run's detection "
+                         f"anchor started from (sha256 {reference_sha256[:12]}... vs {saved[:12]}...); restore "
+                         "those weights or start a new --out")
     if doc["world_size"] != world_size:
         raise ValueError(f"{path}: saved with world size {doc['world_size']}, resuming with {world_size}")
