@@ -131,6 +131,34 @@ def test_stream_is_a_function_of_seed_and_sample_number(tiny):
     assert not torch.equal(PairTrainingSet(tiny, "train", aug, 64, seed=4)[0]["image1"], a[0]["image1"])
 
 
+def test_hard_light_pairs_repeat_within_an_epoch(tiny, tmp_path):
+    from astrofeat.dataset.format import PairRecord
+
+    rec = lambda a, b: PairRecord("x", "y", 10.0, a, b, 0.1, 1, "f.npz")
+    assert [rec(a, b).hard_light() for a, b in ((0, 0), (19.9, -29.9), (20, 0), (0, -30), (math.nan, math.nan))] \
+        == [False, False, True, True, False]
+    root = tmp_path / "ds"
+    shutil.copytree(tiny, root)
+    rows = list(csv.DictReader(open(root / "pairs.csv")))
+    train = [r for r in rows if r["split"] == "train"]
+    train[0]["light_alpha_deg"], train[0]["light_beta_deg"] = "5.0", "90.0"  # hard
+    train[1]["light_alpha_deg"], train[1]["light_beta_deg"] = "5.0", "10.0"  # easy
+    with open(root / "pairs.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    aug = AugmentConfig(**AUG)
+    plain = PairTrainingSet(root, "train", aug, 64, seed=0)
+    more = PairTrainingSet(root, "train", aug, 64, seed=0, hard_light_repeat=3)
+    assert len(more) == len(plain) + 2
+    hard = [i for i, s in enumerate(more.sources) if s.pair is not None and s.pair.hard_light()]
+    assert len(hard) == 3 and {more.sources[i].pair.name for i in hard} == {f"{train[0]['image1']}_{train[0]['image2']}"}
+    epoch = [more._stream(n) for n in range(len(more))]
+    assert sum(i in hard for i in epoch) == 3
+    with pytest.raises(ValueError, match="hard_light_repeat"):
+        PairTrainingSet(root, "train", aug, 64, hard_light_repeat=0)
+
+
 def test_loader_batches_do_not_depend_on_workers(tiny):
     ds = PairTrainingSet(tiny, "train", AugmentConfig(**AUG), 64, seed=0)
 

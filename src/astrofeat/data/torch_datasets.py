@@ -96,18 +96,24 @@ class PairTrainingSet(Dataset):
         seed: stream seed (see the module docstring).
         homography_pairs: also make one synthetic pair by ``H_rnd`` (eq. 14) from every image of this
             split that belongs to no pair, as sec. III-C does for data without pairs.
+        hard_light_repeat: each pair whose light change is sec. V-B's 'hard' (:meth:`PairRecord.hard_light`)
+            stands this many times in an epoch (1 = every pair once), to give light robustness more
+            of the steps.
     """
 
     def __init__(self, datasets, split: str = "train", augment: AugmentConfig | None = None, crop: int = 224,
-                 seed: int = 0, homography_pairs: bool = True):
+                 seed: int = 0, homography_pairs: bool = True, hard_light_repeat: int = 1):
         _check_split(split)
+        if int(hard_light_repeat) != hard_light_repeat or hard_light_repeat < 1:
+            raise ValueError(f"hard_light_repeat must be an integer >= 1, got {hard_light_repeat!r}")
         self.datasets = open_datasets(datasets)
         self.cfg = (augment or AugmentConfig()).check()
         self.augmenter = PairAugmenter(self.cfg, crop)
         self.crop, self.seed, self.split = int(crop), int(seed), split
         self.sources: list[_Source] = []
         for d, ds in enumerate(self.datasets):
-            self.sources += [_Source(d, p, p.image1) for p in ds.split(split)]
+            self.sources += [_Source(d, p, p.image1) for p in ds.split(split)
+                             for _ in range(int(hard_light_repeat) if p.hard_light() else 1)]
             if homography_pairs:
                 paired = {im for p in ds.pairs for im in (p.image1, p.image2)}
                 splits = image_splits(ds)

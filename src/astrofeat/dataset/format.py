@@ -90,6 +90,11 @@ class ImageRecord:
                    *map(float, q), *map(float, p), *s, body, instrument, float(phase_deg))
 
 
+# Sec. V-B's light split: a pair is 'easy' where |alpha| < 20 and |beta| < 30 deg (eq. 17), else 'hard'.
+LIGHT_EASY_ALPHA_DEG = 20.0
+LIGHT_EASY_BETA_DEG = 30.0
+
+
 @dataclass
 class PairRecord:
     """One row of ``pairs.csv``.
@@ -109,6 +114,12 @@ class PairRecord:
     n_corr: int
     flow: str
     split: str = "train"
+
+    def hard_light(self) -> bool:
+        """True where the light change is sec. V-B's 'hard' (|alpha| >= 20 or |beta| >= 30 deg); False
+        for the same Sun, easy light and an unknown (NaN) change."""
+        a, b = abs(self.light_alpha_deg), abs(self.light_beta_deg)
+        return bool(a >= LIGHT_EASY_ALPHA_DEG or b >= LIGHT_EASY_BETA_DEG)
 
     @property
     def name(self) -> str:

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Optional
 
+from astrofeat.dataset.format import LIGHT_EASY_ALPHA_DEG, LIGHT_EASY_BETA_DEG
 from astrofeat.extract.config import DetectConfig, MatchConfig
 
 
@@ -41,8 +42,8 @@ class SubsetConfig:
 
     rule: str = "auto"
     view_easy_deg: float = 15.0
-    light_alpha_easy_deg: float = 20.0
-    light_beta_easy_deg: float = 30.0
+    light_alpha_easy_deg: float = LIGHT_EASY_ALPHA_DEG
+    light_beta_easy_deg: float = LIGHT_EASY_BETA_DEG
 
 
 @dataclass

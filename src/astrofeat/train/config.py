@@ -84,6 +84,8 @@ class DataSection:
     crop: training crop size c (paper: 224 HAFE, 448 LAFE). val_crop: 0 = ``crop``.
     val_max: validation pairs (HAFE) / images (LAFE) used, a fixed subset; 0 = all.
     homography_pairs: train also on H_rnd pairs (eq. 14) made from images that belong to no pair.
+    hard_light_repeat: HAFE: each pair with a hard light change (sec. V-B: |alpha| >= 20 or |beta| >= 30
+        deg) appears this many times per epoch; 1 = the pairs as they are.
     workers: DataLoader worker processes (0 = load in the training process).
     """
 
@@ -94,6 +96,7 @@ class DataSection:
     val_crop: int = 0
     val_max: int = 64
     homography_pairs: bool = True
+    hard_light_repeat: int = 1
     workers: int = 2
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
@@ -211,6 +214,8 @@ class TrainConfig:
             raise ValueError("data.datasets: name at least one pair dataset root (or data.render, a render spec)")
         if self.data.crop < 8 or self.data.crop % 8:
             raise ValueError(f"data.crop: must be a multiple of 8 (the networks' size multiple), got {self.data.crop}")
+        if self.data.hard_light_repeat < 1:
+            raise ValueError(f"data.hard_light_repeat: must be >= 1, got {self.data.hard_light_repeat}")
         if self.data.val_crop % 8:
             raise ValueError(f"data.val_crop: must be a multiple of 8, got {self.data.val_crop}")
         self.data.augment.check()

@@ -173,7 +173,8 @@ class Trainer:
         self.datasets_used = roots
         val_crop = d.val_crop or d.crop
         if self.teacher is None:
-            self.train_set = PairTrainingSet(roots, "train", d.augment, d.crop, t.seed, d.homography_pairs)
+            self.train_set = PairTrainingSet(roots, "train", d.augment, d.crop, t.seed, d.homography_pairs,
+                                             d.hard_light_repeat)
         elif self.cfg.distill.bank:
             self.train_set = self._bank(roots)
         else:
