@@ -838,9 +838,10 @@ def test_descriptor_only_fine_tuning_holds_the_detections_near_the_start(tiny, t
         Trainer(cfg, tmp_path / "run", resume=True)
 
 
-def test_light_fine_tuning_config_loads_and_starts_from_a_committed_checkpoint():
+@pytest.mark.parametrize("name", ["hafe_disk_nce", "hafe_disk_hard", "hafe_disk_crop224"])
+def test_light_fine_tuning_config_loads_and_starts_from_a_committed_checkpoint(name):
     root = Path(__file__).resolve().parents[1]
-    cfg = load_train_config(root / "configs" / "hafe_disk_nce.yaml")
+    cfg = load_train_config(root / "configs" / f"{name}.yaml")
     cfg.check()
     assert cfg.loss.config["nce_weight"] > 0 and cfg.loss.config["anchor_weight"] > 0
     assert (root / cfg.train.init / "model.safetensors").is_file()  # a path, not a shipped name that moves on
