@@ -42,6 +42,7 @@ data:
   val_crop: 512
   val_max: 16
   homography_pairs: true
+  hard_light_repeat: 1
   workers: 1
   augment:
     min_edge: 256
@@ -55,7 +56,7 @@ data:
     student_gain: 1.0
     student_noise: 0.0
 train:
-  steps: 250
+  steps: 600
   batch: 4
   lr: 3.0e-05
   weight_decay: 1.0e-08
@@ -73,7 +74,7 @@ runtime:
   device: cpu
   bf16: auto
   channels_last: true
-  threads: 1
+  threads: 2
   progress: false
 distill:
   teacher: ''
