@@ -106,6 +106,7 @@ class PairTrainingSet(Dataset):
         _check_split(split)
         if int(hard_light_repeat) != hard_light_repeat or hard_light_repeat < 1:
             raise ValueError(f"hard_light_repeat must be an integer >= 1, got {hard_light_repeat!r}")
+        hard_light_repeat = int(hard_light_repeat)
         self.datasets = open_datasets(datasets)
         self.cfg = (augment or AugmentConfig()).check()
         self.augmenter = PairAugmenter(self.cfg, crop)
@@ -113,7 +114,7 @@ class PairTrainingSet(Dataset):
         self.sources: list[_Source] = []
         for d, ds in enumerate(self.datasets):
             self.sources += [_Source(d, p, p.image1) for p in ds.split(split)
-                             for _ in range(int(hard_light_repeat) if p.hard_light() else 1)]
+                             for _ in range(hard_light_repeat if p.hard_light() else 1)]
             if homography_pairs:
                 paired = {im for p in ds.pairs for im in (p.image1, p.image2)}
                 splits = image_splits(ds)

@@ -95,6 +95,13 @@ LIGHT_EASY_ALPHA_DEG = 20.0
 LIGHT_EASY_BETA_DEG = 30.0
 
 
+def hard_light(alpha_deg: float, beta_deg: float, alpha_easy_deg: float = LIGHT_EASY_ALPHA_DEG,
+               beta_easy_deg: float = LIGHT_EASY_BETA_DEG) -> bool:
+    """Sec. V-B's 'hard' light change of eq. 17's angles: |alpha| >= alpha_easy or |beta| >= beta_easy;
+    False for NaN (unknown) angles."""
+    return bool(abs(alpha_deg) >= alpha_easy_deg or abs(beta_deg) >= beta_easy_deg)
+
+
 @dataclass
 class PairRecord:
     """One row of ``pairs.csv``.
@@ -118,8 +125,7 @@ class PairRecord:
     def hard_light(self) -> bool:
         """True where the light change is sec. V-B's 'hard' (|alpha| >= 20 or |beta| >= 30 deg); False
         for the same Sun, easy light and an unknown (NaN) change."""
-        a, b = abs(self.light_alpha_deg), abs(self.light_beta_deg)
-        return bool(a >= LIGHT_EASY_ALPHA_DEG or b >= LIGHT_EASY_BETA_DEG)
+        return hard_light(self.light_alpha_deg, self.light_beta_deg)
 
     @property
     def name(self) -> str:

@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from astrofeat.dataset.format import hard_light
 from astrofeat.eval.config import SubsetConfig
 
 _BLOCK = 1 << 22
@@ -168,7 +169,7 @@ def pair_subset(pair, rule: str, cfg: SubsetConfig, listed: dict | None = None) 
             return "unknown"
         if rule == "light3" and abs(a) < 1e-6 and abs(b) < 1e-6:
             return "same"
-        return "easy" if abs(a) < cfg.light_alpha_easy_deg and abs(b) < cfg.light_beta_easy_deg else "hard"
+        return "hard" if hard_light(a, b, cfg.light_alpha_easy_deg, cfg.light_beta_easy_deg) else "easy"
     if rule == "listed":
         return str((listed or {}).get(pair.name, "all"))
     return "all"
