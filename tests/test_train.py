@@ -21,7 +21,7 @@ from astrofeat.data.augment import AugmentConfig
 from astrofeat.data.homography_pairs import value_noise, write_homography_pairs
 from astrofeat.data.torch_datasets import (PairTrainingSet, PairValidationSet, SingleImageSet, StreamSampler,
                                            collate, image_splits, worker_init_fn)
-from astrofeat.train.config import load_train_config
+from astrofeat.train.config import TrainConfig, TrainSection, load_train_config
 from astrofeat.config import config_differences
 from astrofeat.train.loop import Trainer
 from astrofeat.train.runtime import cpu_has_bf16_matmul, use_bf16
@@ -488,6 +488,22 @@ def test_grad_clip_bounds_the_update_gradient_and_logs_the_raw_norm(tiny, tmp_pa
         config(tiny, "hafe-r2d2", "r2d2", narrow=True, **{"train.grad_clip": -1}).check()
 
 
+def test_keep_every_keeps_the_weights_of_those_steps(tiny, tmp_path):
+    cfg = config(tiny, "hafe-r2d2", "r2d2", steps=6, narrow=True,
+                 **{"train.keep_every": 3, "train.checkpoint_every": 6})
+    Trainer(cfg, tmp_path / "run").fit()
+    kept = sorted(p.name for p in (tmp_path / "run" / "steps").iterdir())
+    assert kept == ["step_3", "step_6"]
+    last = load_file(tmp_path / "run" / "last" / "model.safetensors")
+    six = load_file(tmp_path / "run" / "steps" / "step_6" / "model.safetensors")
+    three = load_file(tmp_path / "run" / "steps" / "step_3" / "model.safetensors")
+    assert all(torch.equal(last[k], six[k]) for k in last)
+    assert any(not torch.equal(last[k], three[k]) for k in last)  # step 3's weights, not a copy of the last
+    assert not (tmp_path / "run" / "steps" / "step_3" / "trainer_state.safetensors").exists()  # weights only
+    with pytest.raises(ValueError, match="keep_every"):
+        TrainConfig(train=TrainSection(keep_every=-1)).check()
+
+
 def test_init_starts_from_a_checkpoint(tiny, tmp_path):
     from astrofeat.models.registry import build, save_checkpoint
 
@@ -838,7 +854,7 @@ def test_descriptor_only_fine_tuning_holds_the_detections_near_the_start(tiny, t
         Trainer(cfg, tmp_path / "run", resume=True)
 
 
-@pytest.mark.parametrize("name", ["hafe_disk_nce", "hafe_disk_hard", "hafe_disk_crop224"])
+@pytest.mark.parametrize("name", ["hafe_disk_nce", "hafe_disk_hard", "hafe_disk_crop224", "hafe_disk_crop224_hard"])
 def test_light_fine_tuning_config_loads_and_starts_from_a_committed_checkpoint(name):
     root = Path(__file__).resolve().parents[1]
     cfg = load_train_config(root / "configs" / f"{name}.yaml")

@@ -109,7 +109,9 @@ class TrainSection:
     """Optimiser and step budget (sec. V-A: Adam, lr 1e-3; batch 8 x 224^2 HAFE, 32 x 448^2 LAFE).
 
     steps: training steps (batches), not epochs. val_every: validation interval in steps (the paper
-    validates every 1500). checkpoint_every: interval of the resumable checkpoint. log_every: CSV /
+    validates every 1500). checkpoint_every: interval of the resumable checkpoint. keep_every: every
+    that many steps the weights alone are also kept as ``steps/step_N`` (0 = off), so that a later
+    choice among checkpoints (on a selection set) has them. log_every: CSV /
     TensorBoard interval. max_nonfinite: consecutive skipped (non-finite) steps before the run stops.
     grad_clip: clip the global gradient norm to this (0 = off). One finite spike (HAFE-R2D2 on the
     synthetic world: norm 8e4 where 0.2-1.5 is usual) fills Adam's second moment for hundreds of
@@ -127,6 +129,7 @@ class TrainSection:
     seed: int = 0
     val_every: int = 1500
     checkpoint_every: int = 250
+    keep_every: int = 0
     log_every: int = 10
     max_nonfinite: int = 50
     grad_clip: float = 0.0
@@ -202,6 +205,8 @@ class TrainConfig:
         if not 0 <= o.lr_final <= o.lr or o.warmup < 0 or o.warmup >= o.steps:
             raise ValueError(f"train: need 0 <= lr_final <= lr and 0 <= warmup < steps, got lr_final "
                              f"{o.lr_final}, lr {o.lr}, warmup {o.warmup}, steps {o.steps}")
+        if o.keep_every < 0:
+            raise ValueError(f"train.keep_every: must be >= 0 (0 = off), got {o.keep_every}")
         if o.grad_clip < 0:
             raise ValueError(f"train.grad_clip: must be >= 0 (0 = off), got {o.grad_clip}")
         # YAML 1.1 reads a bare on/off as a boolean, which reaches this str field as "True"/"False"

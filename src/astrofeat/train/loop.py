@@ -7,6 +7,7 @@ Run directory (``--out``)::
           trainer_state.safetensors (+ .json)  everything --resume needs, one atomic file
     best/ model.safetensors, model.json        weights with the best validation metric so far
     best_mscore/                               distillation only: the best validation M-Score so far
+    steps/step_N/                              weights of step N, every train.keep_every steps (0 = none)
     train.csv, val.csv, events.csv             logs (events: skipped non-finite steps, resumes)
     tb/                                        TensorBoard scalars
 
@@ -244,6 +245,14 @@ class Trainer:
                    "optimizer": self.optimizer.state_dict()}
         save_trainer_state(last, self._state_doc(), tensors)  # written last: resume reads only this
 
+    def keep(self) -> None:
+        """Write the weights alone to ``steps/step_N`` (train.keep_every); rank 0 only."""
+        if not self.is_main:
+            return
+        from astrofeat.models.registry import save_checkpoint
+
+        save_checkpoint(self.model, self.out / "steps" / f"step_{self.step}", self._meta())
+
     def _meta(self, metrics: dict | None = None) -> dict:
         cfg = self.cfg
         return {"training": {"config": to_dict(cfg), "wall_time_s": round(self.wall_time, 1),
@@ -471,6 +480,8 @@ class Trainer:
                             self._after_validation(self.validate(), logs)
                         if self.step % t_cfg.checkpoint_every == 0 or self.step == stop or interrupted:
                             self.save()
+                        if t_cfg.keep_every and self.step % t_cfg.keep_every == 0:
+                            self.keep()
                     self._barrier()
         finally:
             if bar is not None:

@@ -23,7 +23,7 @@ STATE_JSON = "trainer_state.json"
 FORMAT = "astrofeat-trainer-state"
 FORMAT_VERSION = 1
 #: config keys that may differ between a run and its resumption (they do not change the numbers)
-RESUMABLE_CHANGES = ("train.steps", "train.val_every", "train.checkpoint_every", "train.log_every",
+RESUMABLE_CHANGES = ("train.steps", "train.val_every", "train.checkpoint_every", "train.keep_every", "train.log_every",
                      "train.max_nonfinite", "runtime.", "data.workers", "name")
 
 
