@@ -61,12 +61,13 @@ def main() -> None:
                  **({"description": args.start_note} if args.start_note else {})}
         meta["data"]["start_weights"] = start
     meta["notes"] = args.notes
+    val_csv = args.run / "val.csv"  # absent where the run stopped before its first validation
+    val = list(csv.DictReader(val_csv.read_text().splitlines())) if val_csv.is_file() else []
     dest = SHIPPED_DIR / args.name
     save_checkpoint(model, dest, meta)
 
     t = meta["training"]
     cfg = t["config"]
-    val = list(csv.DictReader((args.run / "val.csv").read_text().splitlines()))
     n_params = sum(p.numel() for p in model.parameters())
     lines = [
         f"# Model card: {args.name}", "",
@@ -93,6 +94,9 @@ def main() -> None:
         keys = [k for k in val[0] if k != "step"]
         lines += ["| step | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
         lines += [f"| {r['step']} | " + " | ".join(f"{float(r[k]):.4g}" for k in keys) + " |" for r in val]
+    else:
+        lines.append(f"none: the run stopped at step {last['step']}, before its first validation "
+                     f"(train.val_every {cfg['train']['val_every']})")
     if args.eval_md:
         lines += ["", "## Held-out evaluation", "", args.eval_md.read_text().rstrip()]
     if args.notes:
