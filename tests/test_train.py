@@ -555,8 +555,17 @@ def test_teacher_bank_holds_the_teachers_targets_resumes_and_trains(tiny, teache
     assert build_bank(cfg, full, 5, batch=2, progress=False)["done"] == 5  # resumes at entry 2
     for k, a in before.items():
         np.testing.assert_array_equal(np.load(full / f"{k}.npy"), a)
-    with pytest.raises(ValueError, match="only grows"):
-        build_bank(cfg, full, 4, progress=False)
+    cut = tmp_path / "cut"
+    shutil.copytree(full, cut)
+    (cut / "bank.json").write_text(json.dumps({**doc, "done": 3}))  # a long build stopped after 3 entries
+    with pytest.raises(ValueError, match="only grows, or is cut to entries already built"):
+        build_bank(cfg, cut, 4, progress=False)
+    assert build_bank(cfg, cut, 3, progress=False)["done"] == 3  # cut to its 3 built entries
+    assert build_bank(cfg, tmp_path / "fresh3", 3, progress=False)["done"] == 3
+    assert TeacherBankSet(cut, cfg.data.augment).manifest["size"] == 3 and not list(cut.glob("*.grow"))
+    for k, a in before.items():
+        np.testing.assert_array_equal(np.load(cut / f"{k}.npy"), np.load(tmp_path / "fresh3" / f"{k}.npy"))
+        np.testing.assert_array_equal(np.load(cut / f"{k}.npy"), a[:3])
     other_seed = config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS, **{"train.seed": 3})
     with pytest.raises(ValueError, match="bank.json.*other settings"):
         build_bank(other_seed, full, 5, progress=False)

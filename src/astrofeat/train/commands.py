@@ -63,7 +63,7 @@ def distill_bank_cmd(
     config: Path = typer.Argument(..., help="LAFE distillation config (cell detection and peak descriptor targets)"),
     overrides: Optional[List[str]] = typer.Argument(None, help="dot-list overrides, as for `astrofeat train`"),
     out: Path = typer.Option(..., "--out", help="bank folder (resumed if it holds a partial bank of these settings)"),
-    size: int = typer.Option(..., "--size", help="training samples to store (crops of the training stream)"),
+    size: int = typer.Option(..., "--size", help="training samples to store (crops of the training stream); more than a bank holds grows it, fewer than it has built cuts it"),
     batch: int = typer.Option(8, "--batch", help="teacher batch size"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
 ) -> None:

@@ -66,15 +66,17 @@ def _write_manifest(root: Path, doc: dict) -> None:
 
 
 def _grow(out: Path, shapes: dict, old_size: int, doc: dict) -> None:
-    """Enlarge a bank to ``doc['size']`` entries keeping its first ``old_size``: the grown arrays are
-    written beside the old ones (``*.npy.grow``), then the manifest names the new size, then they
-    replace the old files (:func:`_finish_growth`), so a kill at any point leaves a bank that resumes."""
+    """Resize a bank to ``doc['size']`` entries keeping its first ``min(old_size, size)``: enlarge it, or
+    cut it to a prefix of built entries. The resized arrays are written beside the old ones
+    (``*.npy.grow``), then the manifest names the new size, then they replace the old files
+    (:func:`_finish_growth`), so a kill at any point leaves a bank that resumes."""
+    keep = min(old_size, int(doc["size"]))
     for k, (dt, shape) in shapes.items():
         src = np.load(out / f"{k}.npy", mmap_mode="r", allow_pickle=False)
         if src.shape[0] != old_size or src.shape[1:] != shape[1:]:
             raise ValueError(f"{out / (k + '.npy')}: shape {src.shape} does not match bank.json; choose another --out")
         dst = np.lib.format.open_memmap(out / f"{k}.npy.grow", mode="w+", dtype=dt, shape=shape)
-        dst[:old_size] = src
+        dst[:keep] = src[:keep]
         dst.flush()
         del dst, src
     _write_manifest(out, doc)
@@ -88,8 +90,10 @@ def _finish_growth(out: Path, shapes: dict) -> None:
 
 def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool = True) -> dict:
     """Run ``cfg``'s teacher on samples ``0 .. size-1`` of its training stream and store their cell
-    targets in ``out``; resumes a partial bank of the same settings, and grows a smaller one (its
-    entries are kept: sample ``n`` is the same crop whatever the size). Returns the manifest."""
+    targets in ``out``; resumes a partial bank of the same settings, grows a smaller one (its
+    entries are kept: sample ``n`` is the same crop whatever the size) and cuts a larger one whose
+    first ``size`` entries are built (a stopped long build then serves as a smaller bank at once).
+    Returns the manifest."""
     from astrofeat.data.torch_datasets import SingleImageSet
     from astrofeat.losses.distill import teacher_cell_targets
     from astrofeat.models.registry import load, weights_fingerprint
@@ -121,10 +125,12 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
         if {k: v for k, v in old.items() if k != "done"} | {"size": None} != same:
             raise ValueError(f"{out / 'bank.json'}: a bank of other settings (teacher, crop, data or "
                              f"augmentation differ); choose another --out")
-        if int(old["size"]) > size:
-            raise ValueError(f"{out / 'bank.json'}: holds {old['size']} entries, more than --size {size}; "
-                             f"a bank only grows (sample n is the same crop whatever the size)")
-        if int(old["size"]) < size:
+        if int(old["size"]) > size and done < size:
+            raise ValueError(f"{out / 'bank.json'}: holds {old['size']} entries ({done} built), more than "
+                             f"--size {size}; a bank only grows, or is cut to entries already built "
+                             f"(sample n is the same crop whatever the size)")
+        if int(old["size"]) != size:  # grow, or cut to the first `size` built entries
+            done = min(done, size)
             _grow(out, shapes, int(old["size"]), {**doc, "done": done})
         _finish_growth(out, shapes)
         arrays = {}
