@@ -65,7 +65,7 @@ def _write_manifest(root: Path, doc: dict) -> None:
     os.replace(tmp, root / "bank.json")
 
 
-def _grow(out: Path, shapes: dict, old_size: int, doc: dict) -> None:
+def _resize(out: Path, shapes: dict, old_size: int, doc: dict) -> None:
     """Resize a bank to ``doc['size']`` entries keeping its first ``min(old_size, size)``: enlarge it, or
     cut it to a prefix of built entries. The resized arrays are written beside the old ones
     (``*.npy.grow``), then the manifest names the new size, then they replace the old files
@@ -131,7 +131,7 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
                              f"(sample n is the same crop whatever the size)")
         if int(old["size"]) != size:  # grow, or cut to the first `size` built entries
             done = min(done, size)
-            _grow(out, shapes, int(old["size"]), {**doc, "done": done})
+            _resize(out, shapes, int(old["size"]), {**doc, "done": done})
         _finish_growth(out, shapes)
         arrays = {}
         for k, (dt, shape) in shapes.items():
