@@ -627,6 +627,35 @@ def test_logodds_presence_and_odds_location_rank_cells_as_the_teacher():
         DistillLossConfig(detection_target="cell", location="peak")
 
 
+def test_location_top_asks_the_place_of_the_top_cells_only():
+    """location_top keeps the location term to each image's best cells by the teacher's maximum: moving the
+    student's place in a held cell outside that share leaves the loss alone, in one inside it does not."""
+    from astrofeat.losses import DistillLossConfig
+    from astrofeat.losses.distill import cell_detection_loss, cell_peaks
+
+    target = torch.zeros(1, 1, 16, 32)
+    for (r, c), v in {(3, 5): 0.99, (2, 9): 0.9, (12, 20): 0.7, (10, 30): 0.6}.items():  # one per 8x8 cell
+        target[0, 0, r, c] = v
+    t_max, t_idx = cell_peaks(target, 8)
+    held = t_max >= 0.5
+    student = torch.full((1, 1, 16, 32), 0.3)
+    student[0, 0, 15, 23] = student[0, 0, 7, 7] = 0.6  # its maxima away from the teacher's peaks
+
+    def loss(det, top):
+        return cell_detection_loss(det, t_max, t_idx, held, 8, presence="logodds", location="odds", location_top=top)
+
+    moved_low, moved_top = student.clone(), student.clone()  # the same maxima (presence unchanged), moved
+    moved_low[0, 0, 15, 23], moved_low[0, 0, 12, 20] = 0.3, 0.6  # in the 0.7 cell, third of 8: not in the top 2/8
+    moved_top[0, 0, 7, 7], moved_top[0, 0, 3, 5] = 0.3, 0.6  # in the 0.99 cell
+    assert torch.allclose(loss(moved_low, 0.25), loss(student, 0.25))
+    assert loss(moved_top, 0.25) < loss(student, 0.25) - 1e-3
+    assert loss(moved_low, 1.0) < loss(student, 1.0) - 1e-3  # every held cell counts by default
+    with pytest.raises(ValueError, match="location_top"):
+        DistillLossConfig(detection_target="cell", location_top=0.0)
+    with pytest.raises(ValueError, match="location_top"):
+        DistillLossConfig(location_top=0.5)  # the pixel target has no cells
+
+
 def test_bilinear_peak_sampling_reads_the_student_map_as_extraction_does():
     import numpy as np
 

@@ -45,6 +45,11 @@ and ``location="odds"`` takes the share in the cell over the odds rather than th
 pixel's share can approach 1 without driving the other 63 scores to 0:
 
     L_location = mean_{held c} -log( s_s(p*_c) / sum_{p in c} s_s(p) )
+
+``location_top < 1`` (session 18's diagnosis: the student picks the teacher's cells but not the places in
+them, ``--cells``: its cells with the teacher's places 20.7 %, its own 17.8 %) takes that mean over the held
+cells among each image's top ``location_top`` share by the teacher's cell maximum only, the cells extraction
+keeps, rather than over the half of all cells the teacher holds.
 The "peak" descriptor target is the teacher's descriptor at ``p*_c`` (the point the student will detect
 there) instead of the cell mean.
 
@@ -124,6 +129,9 @@ class DistillLossConfig:
     # scores K) or 'odds' (share of the odds K / (1 - K))
     presence: str = "bce"
     location: str = "score"
+    # the share of each image's cells, ranked by the teacher's cell maximum, whose place the location term
+    # asks for (1 = every held cell; extraction keeps ~6 % of the cells at N = 0.001 h w, module docstring)
+    location_top: float = 1.0
     # a second, rescaled view of the student's image (module docstring, "Scale views"): its smallest scale
     # (the view's side is s times the crop's, s uniform in [scale_views, 1]; 0 = no second view) and the
     # weight of its two terms
@@ -148,8 +156,10 @@ class DistillLossConfig:
         one_of("presence", ("bce", "logodds"))
         one_of("location", ("score", "odds"))
         one_of("scale_target", ("teacher", "student"))
-        if (self.presence, self.location) != ("bce", "score") and self.detection_target != "cell":
-            raise ValueError("loss.config.presence and loss.config.location apply to detection_target='cell' only")
+        if not 0.0 < self.location_top <= 1.0:
+            raise ValueError(f"loss.config.location_top must be in (0, 1], got {self.location_top}")
+        if (self.presence, self.location, self.location_top) != ("bce", "score", 1.0) and self.detection_target != "cell":
+            raise ValueError("loss.config.presence, location and location_top apply to detection_target='cell' only")
         if self.descriptor_negatives != "image" and self.descriptor_loss != "infonce":
             raise ValueError("loss.config.descriptor_negatives applies to descriptor_loss='infonce' only")
         if self.descriptor_sampling == "bilinear" and self.descriptor_target != "peak":
@@ -271,12 +281,13 @@ def log_odds(k: Tensor, eps: float = 1e-6) -> Tensor:
 
 
 def cell_detection_loss(det_s: Tensor, t_max: Tensor, t_idx: Tensor, held: Tensor, cell: int, eps: float = 1e-6,
-                        presence: str = "bce", location: str = "score") -> Tensor:
+                        presence: str = "bce", location: str = "score", location_top: float = 1.0) -> Tensor:
     """The cell detection term (module docstring): presence of the cells' maxima (BCE or log-odds
     regression) + location cross-entropy (share of the scores or of the odds).
 
     ``t_max, t_idx``: the teacher's :func:`cell_peaks`; ``held (B, 1, H/cell, W/cell)``: cells whose
-    teacher maximum passes the detection threshold."""
+    teacher maximum passes the detection threshold. ``location_top < 1`` keeps the location term to the
+    held cells among each image's top ``location_top`` share by ``t_max``: the places extraction keeps."""
     s_cells = F.pixel_unshuffle(det_s, cell)  # (B, cell², h, w)
     s_max = s_cells.amax(dim=1, keepdim=True)
     if presence == "logodds":
@@ -288,6 +299,10 @@ def cell_detection_loss(det_s: Tensor, t_max: Tensor, t_idx: Tensor, held: Tenso
         s_cells = s_cells.clamp(0.0, 1.0 - eps)
         s_cells = s_cells / (1.0 - s_cells)
     share = s_cells.gather(1, t_idx) / s_cells.sum(dim=1, keepdim=True).clamp_min(eps)
+    if location_top < 1.0:
+        k = max(1, round(location_top * t_max[0].numel()))
+        floor = t_max.flatten(1).topk(k, dim=1).values[:, -1]  # (B,): each image's k-th largest cell maximum
+        held = held & (t_max >= floor.view(-1, 1, 1, 1))
     held = held.to(share.dtype)
     location_term = -(torch.log(share.clamp_min(eps)) * held).sum() / held.sum().clamp_min(1.0)
     return presence_term + location_term
@@ -428,7 +443,7 @@ class DistillLoss(nn.Module):
             descriptor = (student_des - target_des).pow(2).sum(1).mean()
         if cfg.detection_target == "cell":
             detection = cell_detection_loss(det_s, t_max, t_idx, held, cell, presence=cfg.presence,
-                                            location=cfg.location)
+                                            location=cfg.location, location_top=cfg.location_top)
         else:
             detection = binary_cross_entropy(det_s, target_det).mean()
         return descriptor, detection
