@@ -509,6 +509,29 @@ def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overr
     assert_same_features(tex.extract(img), oex.extract(img))
 
 
+def test_fine_lafe_exports_with_its_stride4_descriptors(tmp_path: Path) -> None:
+    """LAFE with the stride-4 decoder (model.config.fine): the graph declares stride 4, runs whole (its
+    descriptor map is not the head pattern) and ORT's features are the torch path's."""
+    torch.manual_seed(2)
+    model = build("lafe", overrides=["stem=s4dw", "fine=true"]).eval()
+    with torch.no_grad():
+        model.detector.weight.mul_(30.0)
+        for conv in (model.fine.descriptor, model.fine.place):  # zero-initialised: give them values to export
+            conv.weight.normal_(0.0, 1.0)
+    ckpt = save_checkpoint(model, tmp_path / "fine", {"notes": "random, for tests"})
+    export_model(ckpt, tmp_path / "fine.onnx", exporter="torchscript")
+    oex = OnnxExtractor(tmp_path / "fine.onnx", SINGLE, threads=1)
+    assert oex.head is None and oex.stride == 4
+    tex = DenseExtractor(model, SINGLE)
+    x = resize_image(_image(96, 128, seed=5), 128, 96)
+    a, b = tex.dense_maps(x), oex.dense_maps(x)
+    assert b["des"].shape[-2:] == (24, 32)
+    for k in ("des", "det"):
+        assert float(np.abs(a[k].reshape(b[k].shape) - b[k]).max()) < 1e-4, k
+    img = _image(200, 184, seed=6)
+    assert_same_features(tex.extract(img), oex.extract(img))
+
+
 def test_graphs_without_the_head_pattern_run_whole(tmp_path: Path) -> None:
     import onnx
 

@@ -234,6 +234,37 @@ def test_lafe_descriptor_context_starts_switched_off():
     assert (a["des"] - b["des"]).abs().max() > 1e-2
 
 
+def test_lafe_fine_decoder_starts_as_the_upsampled_stride8_lafe() -> None:
+    """fine=True: a trained stride-8 LAFE starts it (only fine.* missing, LAFE.new_modules) with the same
+    detections and its descriptors read through a 2x bilinear upsampling; the map is then at stride 4 and the
+    zero-initialised convs, once set, change both the descriptors and the places in the 4x4 cells."""
+    from dataclasses import replace
+
+    from astrofeat.models.registry import build, load
+
+    torch.manual_seed(0)
+    base = load("lafe").eval()
+    net = build("lafe", replace(base.config, fine=True)).eval()
+    missing = net.load_state_dict(base.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("fine.") for k in missing) and net.new_modules() == ("fine.",)
+    assert net.stride == 4 and base.stride == 8 and net.cell == 8
+    x = torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        a, b = net(x), base(x)
+        assert a["des"].shape == (1, 128, 16, 24) and torch.equal(a["det"], b["det"])
+        up = torch.nn.functional.interpolate(base(x, raw=True)["des_raw"], size=(16, 24), mode="bilinear",
+                                             align_corners=False)
+        assert torch.allclose(a["des"], torch.nn.functional.normalize(up, dim=1), atol=1e-5)
+        net.fine.place.bias.copy_(torch.arange(16.0))  # offset k on pixel (k // 4, k % 4) of every 4x4 cell
+        torch.nn.init.normal_(net.fine.descriptor.weight, 0.0, 1.0)
+        c = net(x, raw=True)
+        diff = c["det_logits"] - base(x, raw=True)["det_logits"]
+    assert torch.allclose(diff[0, 0, 4:8, 8:12], torch.arange(16.0).view(4, 4))
+    assert (torch.nn.functional.normalize(c["des_raw"], dim=1) - a["des"]).abs().max() > 1e-2
+    with pytest.raises(ValueError, match="stride-4 stem"):
+        build("lafe", overrides=["fine=true"])
+
+
 def test_lafe_s4place_starts_as_the_conv_head_and_needs_a_stride4_stem():
     """det_head='s4place': a zero-initialised 1x1 conv of the stride-4 stem's map adds a logit offset per pixel
     of its 4x4 cell; a conv-head LAFE's weights start it unchanged (only place4.* missing, LAFE.new_modules)."""

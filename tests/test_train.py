@@ -638,6 +638,26 @@ def test_teacher_bank_holds_the_teachers_targets_resumes_and_trains(tiny, teache
         build_bank(config(tiny, "lafe", "distill", steps=4, teacher=teacher), tmp_path / "bad", 2, progress=False)
 
 
+def test_fine_lafe_distils_from_a_bank_and_from_a_live_teacher(tiny, teacher, tmp_path):
+    """LAFE with the stride-4 decoder (model.config.fine): its stride-4 descriptors are read at the bank's
+    8x8-cell peaks, with scale views; from a live teacher loss.config.cell=8 names the cells. The decoder's
+    zero-initialised place conv learns (the untrained teacher holds too few cells for the InfoNCE term)."""
+    from astrofeat.train.teacher_bank import build_bank
+
+    bank = tmp_path / "bank"
+    build_bank(config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS), bank, 3, progress=False)
+    fine = {"model.config.stem": "s4dw", "model.config.fine": True, "train.val_every": 100,
+            "loss.config.presence": "logodds", "loss.config.location": "odds"}
+    for extra in ({"distill.bank": str(bank), "loss.config.scale_views": 0.5}, {"loss.config.cell": 8}):
+        run = Trainer(config(tiny, "lafe", "distill", steps=3, teacher=teacher, **CELL_LOSS, **fine, **extra),
+                      tmp_path / f"run{len(extra)}")
+        assert run.model.stride == 4
+        run.fit()
+        assert run.step == 3 and float(run.model.fine.place.weight.detach().abs().max()) > 0
+        rows = list(csv.DictReader(open(tmp_path / f"run{len(extra)}" / "train.csv")))
+        assert len(rows) == 3 and all(math.isfinite(float(r["total"])) for r in rows)
+
+
 def test_stem_transfer_keeps_the_rest_and_learns_the_old_stride4_features(tiny, teacher, tmp_path):
     """`stem-transfer`: the s4-stem LAFE holds the source's stride-8 blocks and heads bit for bit, its
     stem learns the source's stride-4 features from the bank's crops (error falls), and the result is

@@ -18,6 +18,12 @@ candidate, scored by one model's cell maximum and placed at the other model's ce
 student's descriptors — whether the student loses in *which* cells it picks or *where* in them:
 
     python tools/val_score.py configs/lafe_ft_nce.yaml --swap lafe checkpoints/hafe_disk_ft_s200 --cells
+
+``--pool K`` also scores each named model with its descriptor map averaged over K x K cells and read back
+bilinearly at the keypoints, as a stride-K head would be read: what a coarser descriptor map costs a model
+whose own map is finer (a stride-1 teacher against a stride-8 student):
+
+    python tools/val_score.py configs/lafe_ft_nce.yaml checkpoints/hafe_disk_c224h3_s100 --pool 8 --pool 4
 """
 from __future__ import annotations
 
@@ -51,6 +57,26 @@ class Mixture(torch.nn.Module):
         if des.shape[-2:] != x.shape[-2:]:
             des = F.interpolate(des, size=x.shape[-2:], mode="bilinear", align_corners=False)
         return {"des": F.normalize(des, dim=1), "det": k["det"], "qlt": k["qlt"]}
+
+
+class Pooled(torch.nn.Module):
+    """``model`` with its descriptor map averaged over ``k x k`` cells (stride k), then read as :class:`Mixture`."""
+
+    stride = 1
+
+    def __init__(self, model: torch.nn.Module, k: int) -> None:
+        super().__init__()
+        self.model, self.k = model, k
+        self.size_multiple = max(k, int(getattr(model, "size_multiple", getattr(model, "stride", 1))))
+
+    def forward(self, x: torch.Tensor) -> dict:
+        out = self.model(x)
+        des = out["des"].float()
+        if des.shape[-2:] != x.shape[-2:]:
+            des = F.interpolate(des, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        des = F.avg_pool2d(des, self.k)  # (B, D, H/k, W/k)
+        des = F.interpolate(des, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return {"des": F.normalize(des, dim=1), "det": out["det"], "qlt": out["qlt"]}
 
 
 class Memo(torch.nn.Module):
@@ -101,6 +127,8 @@ def main() -> None:
                     help="score both, and keypoints of each with the other's descriptors")
     ap.add_argument("--cells", action="store_true",
                     help="with --swap: cell choice of one model and position in the cell of the other")
+    ap.add_argument("--pool", type=int, action="append", default=[], metavar="K",
+                    help="also score each named model with its descriptor map averaged over K x K cells")
     ap.add_argument("--override", action="append", default=[], help="config override, e.g. data.val_max=8")
     args = ap.parse_args()
 
@@ -108,6 +136,9 @@ def main() -> None:
     d = cfg.data
     pairs = PairValidationSet(d.val_datasets or d.datasets, "val", d.augment, d.val_crop or d.crop, d.val_max)
     runs = [(spec, load(spec)) for spec in args.models]
+    if args.pool:  # each model runs once per batch for its pooled variants too
+        runs = [(spec, Memo(model)) for spec, model in runs]
+        runs += [(f"{spec}, descriptors pooled to stride {k}", Pooled(model, k)) for k in args.pool for spec, model in runs]
     if args.swap:
         student, teacher = (load(spec).eval() for spec in args.swap)
         s_name, t_name = args.swap

@@ -132,6 +132,9 @@ class DistillLossConfig:
     # the share of each image's cells, ranked by the teacher's cell maximum, whose place the location term
     # asks for (1 = every held cell; extraction keeps ~6 % of the cells at N = 0.001 h w, module docstring)
     location_top: float = 1.0
+    # the student's cell side in pixels (0 = its descriptor map's stride; LAFE with ``fine`` has stride-4
+    # descriptors and 8x8 cells: 8). A teacher bank's targets name their cells themselves.
+    cell: int = 0
     # a second, rescaled view of the student's image (module docstring, "Scale views"): its smallest scale
     # (the view's side is s times the crop's, s uniform in [scale_views, 1]; 0 = no second view) and the
     # weight of its two terms
@@ -156,6 +159,8 @@ class DistillLossConfig:
         one_of("presence", ("bce", "logodds"))
         one_of("location", ("score", "odds"))
         one_of("scale_target", ("teacher", "student"))
+        if self.cell < 0:
+            raise ValueError(f"loss.config.cell must be 0 (the descriptor stride) or a cell side, got {self.cell}")
         if not 0.0 < self.location_top <= 1.0:
             raise ValueError(f"loss.config.location_top must be in (0, 1], got {self.location_top}")
         if (self.presence, self.location, self.location_top) != ("bce", "score", 1.0) and self.detection_target != "cell":
@@ -391,10 +396,14 @@ class DistillLoss(nn.Module):
         target_det = (det_t * qlt_t).detach()
         cfg = self.config
         cell = det_s.shape[2] // des_s.shape[2] if des_s.shape[2] else 1
+        if cfg.cell:
+            cell = cfg.cell
         t_max = t_idx = held = None
         if cfg.detection_target == "cell" or cfg.descriptor_target == "peak" or cfg.descriptor_cells == "held":
             h, w = det_s.shape[2:]
-            if cell < 1 or h % cell or w % cell or (h // cell, w // cell) != tuple(des_s.shape[2:]):
+            fits = (h // cell, w // cell) == tuple(des_s.shape[2:]) or (cfg.descriptor_sampling == "bilinear"
+                                                                         and cfg.descriptor_target == "peak")
+            if cell < 1 or h % cell or w % cell or not fits:
                 raise ValueError(f"cell targets need an input that is a whole number of the student's cells: "
                                  f"student des {tuple(des_s.shape)}, det {tuple(det_s.shape)}")
             t_max, t_idx = cell_peaks(target_det, cell)
@@ -416,10 +425,15 @@ class DistillLoss(nn.Module):
                              "detection_target='cell' with descriptor_target='peak', got "
                              f"{cfg.detection_target!r} / {cfg.descriptor_target!r}")
         t_max, t_idx, t_des = (teacher[k] for k in CELL_TARGET_KEYS)
-        b, _, h, w = des_s.shape
-        if tuple(t_max.shape) != (b, 1, h, w) or tuple(t_idx.shape) != (b, 1, h, w) or t_des.shape != des_s.shape:
+        b, _, h, w = t_max.shape  # the cells; the student's descriptor map may be finer (LAFE ``fine``)
+        hd, wd = des_s.shape[2:]
+        if (tuple(t_idx.shape) != (b, 1, h, w) or tuple(t_des.shape) != (b, des_s.shape[1], h, w)
+                or des_s.shape[0] != b or hd % h or wd % w or hd // h != wd // w):
             raise ValueError(f"teacher cell targets {tuple(t_max.shape)}, {tuple(t_idx.shape)}, {tuple(t_des.shape)} "
                              f"do not fit the student's descriptor map {tuple(des_s.shape)}")
+        if (hd, wd) != (h, w) and cfg.descriptor_sampling != "bilinear":
+            raise ValueError(f"a student descriptor map {tuple(des_s.shape)} finer than its {h}x{w} cells is read at "
+                             f"the peaks: loss.config.descriptor_sampling must be 'bilinear'")
         cell = det_s.shape[2] // h if h else 1
         if cell < 1 or det_s.shape[2:] != (h * cell, w * cell):
             raise ValueError(f"student det {tuple(det_s.shape)} is not a whole number of its {h}x{w} cells")

@@ -9,6 +9,9 @@ stride-8 map:
 - descriptor: one GIRB (128 channels, expansion 6, squeeze-excitation if ``desc_se``) and a 1x1 conv
   to D = 128 channels, L2-normalised at stride 8. The dense descriptor map is never upsampled
   inside the network: callers sample it at keypoints (bilinear, then L2-normalise).
+
+``fine=True`` (not in the paper) adds a stride-4 decoder, :class:`FineDecoder`; the descriptor map is
+then at stride 4.
 """
 from __future__ import annotations
 
@@ -23,6 +26,41 @@ from astrofeat.models.base import DenseFeatureNet
 from astrofeat.models.blocks import ACTIVATIONS, GIRB, ConvNormAct, GIRBConfig, make_divisible, softplus_score
 
 DET_HEADS = ("conv", "girb", "s4place")
+
+
+class FineDecoder(nn.Module):
+    """A stride-4 decoder step (not in the paper; session 19, issue 14: the student lost ~5 points of
+    validation M-Score in its descriptors and ~3 in the place of its keypoints inside the 8x8 cell, both
+    below the stride-8 map's resolution). The stem's map ``f4 (B, C4, H/4, W/4)`` and the stride-8 map ``f
+    (B, C, H/8, W/8)`` meet as in a U-Net decoder,
+
+        h = dw3x3( hardswish( BN( 1x1(f4) + up2( 1x1(f) ) ) ) ),   (B, E, H/4, W/4)
+
+    and two zero-initialised 1x1 convs of ``h`` add (i) a stride-4 residual to the descriptor map, ``des =
+    up2(des_8) + 1x1(h)`` (B, D, H/4, W/4), and (ii) a logit offset to each pixel of its 4x4 stride-4 cell
+    (pixel-shuffled, as ``det_head="s4place"``). Both start at zero, so a trained stride-8 LAFE starts as its
+    descriptor map read through a 2x bilinear upsampling (the same map to the interpolation order) and the
+    same detection map."""
+
+    def __init__(self, c4: int, c: int, descriptor_dim: int, width: int) -> None:
+        super().__init__()
+        self.lateral = nn.Conv2d(c4, width, 1, bias=False)
+        self.top = nn.Conv2d(c, width, 1, bias=False)
+        self.norm = nn.BatchNorm2d(width)
+        self.act = nn.Hardswish()
+        self.depthwise = ConvNormAct(width, width, 3, groups=width, activation="hardswish")
+        self.descriptor = nn.Conv2d(width, descriptor_dim, 1)
+        self.place = nn.Conv2d(width, 16, 1)
+        for conv in (self.descriptor, self.place):
+            nn.init.zeros_(conv.weight)
+            nn.init.zeros_(conv.bias)
+
+    def forward(self, f4: torch.Tensor, f: torch.Tensor, des8: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(des (B, D, H/4, W/4), place logits (B, 1, H, W))`` from the two maps and the stride-8 descriptors."""
+        up = F.interpolate(self.top(f), size=f4.shape[-2:], mode="bilinear", align_corners=False)
+        h = self.depthwise(self.act(self.norm(self.lateral(f4) + up)))
+        des = F.interpolate(des8, size=f4.shape[-2:], mode="bilinear", align_corners=False) + self.descriptor(h)
+        return des, F.pixel_shuffle(self.place(h), 4)
 
 
 @dataclass
@@ -42,7 +80,9 @@ class LafeConfig:
     inside the 8x8 cell; zero-initialised, so a trained ``conv`` LAFE starts it unchanged). ``desc_context``
     (not in the paper): the descriptor head reads the stride-8 map plus a stride-16 context of it (3x3
     depthwise stride 2, hard-swish, 1x1, BN, bilinear upsampling), so each cell's descriptor sees about twice
-    the image extent, for scale changes; the BN scale starts at 0, so a LAFE without it starts unchanged."""
+    the image extent, for scale changes; the BN scale starts at 0, so a LAFE without it starts unchanged.
+    ``fine`` (not in the paper; needs a stride-4 stem and ``det_head="conv"``): the stride-4 decoder
+    :class:`FineDecoder` of width ``fine_width``; the descriptor map's stride becomes 4."""
 
     backbone: str = "mn3"
     desc_se: bool = False
@@ -56,6 +96,8 @@ class LafeConfig:
     det_head: str = "conv"
     det_expansion: int = 3
     desc_context: bool = False
+    fine: bool = False
+    fine_width: int = 32
 
 
 def descriptor_girb(backbone: str, c_in: int, cfg: LafeConfig) -> GIRBConfig:
@@ -73,7 +115,7 @@ def descriptor_girb(backbone: str, c_in: int, cfg: LafeConfig) -> GIRBConfig:
 
 
 class LAFE(DenseFeatureNet):
-    """(B, 1, H, W) -> des (B, D, H/8, W/8), det (B, 1, H, W), qlt = ones (B, 1, H, W)."""
+    """(B, 1, H, W) -> des (B, D, H/8, W/8) (H/4 with ``fine``), det (B, 1, H, W), qlt = ones (B, 1, H, W)."""
 
     stride = 8
     cell = 8
@@ -114,12 +156,21 @@ class LAFE(DenseFeatureNet):
             nn.init.zeros_(self.context[1][1].weight)  # the context starts switched off
         self.descriptor = nn.Sequential(GIRB(descriptor_girb(cfg.backbone, c, cfg)),
                                         nn.Conv2d(cfg.desc_channels, cfg.descriptor_dim, 1))
+        self.fine = None
+        if cfg.fine:
+            if cfg.stem not in STRIDE4_STEMS or cfg.det_head != "conv":
+                raise ValueError(f"LAFE fine=True reads the stride-4 stem's map and adds its own place offsets: "
+                                 f"needs a stem of {STRIDE4_STEMS} and det_head='conv', got stem={cfg.stem!r}, "
+                                 f"det_head={cfg.det_head!r}")
+            c4 = self.backbone[0][-1].num_features
+            self.fine = FineDecoder(c4, c, cfg.descriptor_dim, cfg.fine_width)
+            self.stride = 4  # the descriptor map's; detection keeps its 8x8 cells (``cell``)
 
     def new_modules(self) -> tuple[str, ...]:
         """State-dict prefixes a ``train.init`` start may lack: modules of this config that start as the
         identity (``det_block`` with ``det_head="girb"``), so a LAFE without them starts the same function."""
         new = {"girb": ("det_block.",), "s4place": ("place4.",)}.get(self.config.det_head, ())
-        return new + (("context.",) if self.config.desc_context else ())
+        return new + (("context.",) if self.config.desc_context else ()) + (("fine.",) if self.config.fine else ())
 
     def forward(self, x: torch.Tensor, raw: bool = False) -> dict[str, torch.Tensor]:
         self.check_input(x)
@@ -132,4 +183,8 @@ class LAFE(DenseFeatureNet):
         g = f
         if self.context is not None:  # (B, C, H/16, W/16) -> (B, C, H/8, W/8), added to the head's input
             g = f + F.interpolate(self.context(f), size=f.shape[-2:], mode="bilinear", align_corners=False)
-        return self.output(self.descriptor(g), det_logits, softplus_score(det_logits), None, None, raw)
+        des = self.descriptor(g)
+        if self.fine is not None:  # (B, D, H/4, W/4) and a logit offset per pixel of each 4x4 cell
+            des, place = self.fine(f4, f, des)
+            det_logits = det_logits + place
+        return self.output(des, det_logits, softplus_score(det_logits), None, None, raw)
