@@ -480,7 +480,7 @@ def test_sparse_descriptor_head_gives_the_dense_graphs_features(lafe) -> None:
 
 
 @pytest.mark.parametrize("overrides", [["stem=s4", "det_head=girb"], ["stem=s4dw"], ["stem=s4dw", "desc_kernel=1"],
-                                       ["stem=s4dw", "det_head=s4place"]])
+                                       ["stem=s4dw", "det_head=s4place"], ["stem=s4dw", "desc_blur=0.125"]])
 def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overrides: list) -> None:
     """LAFE with a stride-4 stem (model.config.stem=s4 with the GIRB detection block det_head=girb, the
     factored stem s4dw, and that with a pointwise descriptor head desc_kernel=1): ORT equals torch on the
@@ -500,6 +500,7 @@ def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overr
     export_model(ckpt, tmp_path / "s4.onnx", exporter="torchscript")
     oex = OnnxExtractor(tmp_path / "s4.onnx", SINGLE, threads=1)
     assert oex.head is not None and oex.stride == 8 and oex.head.kernel == model.config.desc_kernel
+    assert oex.head.blur == bool(model.config.desc_blur)  # the fixed 3x3 filter runs in the cell graph too
     tex = DenseExtractor(model, SINGLE)
     x = resize_image(_image(96, 128, seed=5), 128, 96)
     a, b = tex.dense_maps(x), OnnxExtractor(tmp_path / "s4.onnx", SINGLE, threads=1, sparse_head=False).dense_maps(x)

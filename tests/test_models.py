@@ -265,6 +265,35 @@ def test_lafe_fine_decoder_starts_as_the_upsampled_stride8_lafe() -> None:
         build("lafe", overrides=["fine=true"])
 
 
+def test_lafe_desc_blur_smooths_the_stride8_map_only() -> None:
+    """desc_blur=b: the raw stride-8 descriptor map filtered by [b, 1-2b, b] per axis (a constant map kept,
+    edges replicated); detections and the weights are those of the unblurred LAFE."""
+    from dataclasses import replace
+
+    from astrofeat.models.lafe import blur3, blur_kernel
+    from astrofeat.models.registry import build
+
+    torch.manual_seed(0)
+    x = torch.rand(2, 3, 5, 7)
+    kernel = blur_kernel(0.125, 3)
+    assert torch.allclose(blur3(torch.ones_like(x), kernel), torch.ones_like(x))
+    y = blur3(x, kernel)
+    want = 0.125 * x[:, :, 1, 2] + 0.75 * x[:, :, 2, 2] + 0.125 * x[:, :, 3, 2]  # along rows, at an inner cell
+    want = (0.125 * (0.125 * x[:, :, 1, 1] + 0.75 * x[:, :, 2, 1] + 0.125 * x[:, :, 3, 1]) + 0.75 * want
+            + 0.125 * (0.125 * x[:, :, 1, 3] + 0.75 * x[:, :, 2, 3] + 0.125 * x[:, :, 3, 3]))
+    assert torch.allclose(y[:, :, 2, 2], want, atol=1e-6)
+    base = build("lafe").eval()
+    net = build("lafe", replace(base.config, desc_blur=0.125)).eval()
+    net.load_state_dict(base.state_dict())
+    img = torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        a, b = net(img, raw=True), base(img, raw=True)
+    assert torch.equal(a["det"], b["det"]) and torch.allclose(a["des_raw"], blur3(b["des_raw"], blur_kernel(0.125, 128)),
+                                                     atol=1e-6)
+    with pytest.raises(ValueError, match="desc_blur"):
+        build("lafe", overrides=["desc_blur=0.5"])
+
+
 def test_lafe_s4place_starts_as_the_conv_head_and_needs_a_stride4_stem():
     """det_head='s4place': a zero-initialised 1x1 conv of the stride-4 stem's map adds a logit offset per pixel
     of its 4x4 cell; a conv-head LAFE's weights start it unchanged (only place4.* missing, LAFE.new_modules)."""

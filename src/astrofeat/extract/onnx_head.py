@@ -15,6 +15,10 @@ exported graph by its pattern and returns
   same normalisation ``x / max(||x||, eps)``; then the bilinear blend of each keypoint's four cells and its
   normalisation (:func:`~astrofeat.extract.detect.sample_descriptors`' arithmetic in float32).
 
+A fixed 3x3 depthwise filter between the final conv and the normalisation, on the map padded by edge
+replication (LAFE's ``desc_blur``), is found too: the head then runs on the cells' clamped 3x3 neighbourhoods
+and the cell graph filters before it normalises.
+
 The descriptors equal the dense map's at those cells to float32 rounding (different summation
 order). A graph whose head does not match the pattern (squeeze-excitation in the head, a residual,
 another architecture) returns None and is run densely. Nothing here imports torch.
@@ -39,6 +43,7 @@ class HeadGraphs:
     feature: str  # name of the head's input in the detection graph
     kernel: int  # depthwise kernel side k (odd)
     qlt_ones: bool = False  # the graph's qlt is a constant 1 (LAFE has no reliability map): not computed
+    blur: bool = False  # a 3x3 filter of the raw map before normalisation: the cell graph takes btaps (9, K)
 
 
 def _attrs(node) -> dict:
@@ -89,7 +94,11 @@ def split_descriptor_head(model) -> HeadGraphs | None:
     div = producer.get("des")
     if div is None or div.op_type != "Div":
         return None
-    final = conv(div.input[0], False)
+    top = div.input[0]
+    blur = _edge_blur(producer, top, array)
+    if blur is not None:  # des = normalise(filter3x3(pad_edge(final conv)))
+        blur_weights, top = blur
+    final = conv(top, False)
     eps = _normalisation_eps(producer, div, array)
     if final is None or eps is None:
         return None
@@ -105,8 +114,30 @@ def split_descriptor_head(model) -> HeadGraphs | None:
         return None
     ones = _constant_ones(producer, "qlt", array)
     return HeadGraphs(detection=_detection_graph(model, feature, with_qlt=not ones),
-                      cells=_cell_graph(expand, act1, dw, act2, project, final, eps),
-                      feature=feature, kernel=int(dw[1].shape[-1]), qlt_ones=ones)
+                      cells=_cell_graph(expand, act1, dw, act2, project, final, eps,
+                                        blur_weights if blur is not None else None),
+                      feature=feature, kernel=int(dw[1].shape[-1]), qlt_ones=ones, blur=blur is not None)
+
+
+def _edge_blur(producer, name: str, array):
+    """``(weights (D, 9), input)`` if ``name`` is a bias-free 3x3 depthwise Conv of constant weights on an
+    edge-replicating Pad of one cell per side, else None."""
+    n = producer.get(name)
+    if n is None or n.op_type != "Conv" or len(n.input) != 2:
+        return None
+    w, a = array(n.input[1]), _attrs(n)
+    if w is None or w.ndim != 4 or w.shape[1:] != (1, 3, 3) or a.get("group") != w.shape[0] \
+            or any(a.get("pads", [0] * 4)) or a.get("strides", [1, 1]) != [1, 1] or a.get("dilations", [1, 1]) != [1, 1]:
+        return None
+    pad = producer.get(n.input[0])
+    if pad is None or pad.op_type != "Pad" or _attrs(pad).get("mode") not in (b"edge", "edge") or len(pad.input) < 2:
+        return None
+    pads = array(pad.input[1])
+    if pads is None:  # the TorchScript exporter computes F.pad's pads from constants: fold them
+        pads = _fold_constant(producer, pad.input[1], array)
+    if pads is None or list(np.asarray(pads).ravel()) != [0, 0, 1, 1, 0, 0, 1, 1]:
+        return None
+    return w.reshape(w.shape[0], 9).astype(np.float32), pad.input[0]
 
 
 def _constant_ones(producer, name: str, array) -> bool:
@@ -179,10 +210,50 @@ def _detection_graph(model, feature: str, with_qlt: bool = True) -> bytes:
     return sub.SerializeToString()
 
 
-def _cell_graph(expand, act1, dw, act2, project, final, eps: float) -> bytes:
+def _fold_constant(producer, name: str, array, limit: int = 32):
+    """The value of ``name`` if the nodes it depends on read only constants (at most ``limit`` nodes), by
+    running them with ONNX's reference evaluator; else None."""
+    from onnx import helper, numpy_helper
+    from onnx.reference import ReferenceEvaluator
+
+    nodes, inits, stack, seen = [], {}, [name], set()
+    while stack:
+        x = stack.pop()
+        if x in seen or not x:
+            continue
+        seen.add(x)
+        value = array(x)
+        if value is not None:
+            inits[x] = value
+            continue
+        n = producer.get(x)
+        if n is None or len(nodes) >= limit:
+            return None  # a graph input, or too far
+        nodes.append(n)
+        stack.extend(n.input)
+    ordered, known = [], set(inits)
+    while nodes:  # topological order: a node once all its inputs are known
+        ready = [n for n in nodes if all(i in known or not i for i in n.input)]
+        if not ready:
+            return None
+        for n in ready:
+            ordered.append(n)
+            known.update(n.output)
+            nodes.remove(n)
+    graph = helper.make_graph(ordered, "fold", [], [helper.make_tensor_value_info(name, 0, None)],
+                              [numpy_helper.from_array(np.asarray(v), k) for k, v in inits.items()])
+    try:
+        return ReferenceEvaluator(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])).run(None, {})[0]
+    except Exception:  # noqa: BLE001 - any node the evaluator cannot run means: not a known constant
+        return None
+
+
+def _cell_graph(expand, act1, dw, act2, project, final, eps: float, blur=None) -> bytes:
     """feat_cells (U, C) float32, taps (k*k, K) int64 row indices into the U expanded cells (U = the zero
     row outside the map), corners (4, n) int64 rows of the K cells, weights (4, n, 1) float32 -> desc (n, D):
     the head on the K cells (each L2-normalised, as the dense map), blended at the n points, normalised.
+    With ``blur (D, 9)``: the head runs on S cells (taps (k*k, S)) and btaps (9, K) int64, rows of those S
+    cells, give each of the K cells its 3x3 neighbourhood (edges clamped), filtered before the normalisation.
 
     The projection and the final 1x1 conv are two linear maps in a row (no activation between them), so
     they run as one product ``x (W_p W_f) + (b_p W_f + b_f)`` (composed in float64): ~11 % fewer
@@ -218,8 +289,20 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float) -> bytes:
         acc = f"m{j}" if acc is None else f"s{j}"
     nodes.append(helper.make_node("Add", [acc, "bd"], ["d_lin"]))
     nodes += _copy_activation(act2, "d_lin", "d_act", "a2", inits)
-    nodes += [helper.make_node("Gemm", ["d_act", "wpf", "bpf"], ["q"]),
-              helper.make_node("ReduceL2", ["q", "axis1"], ["q_norm"], keepdims=1),
+    nodes.append(helper.make_node("Gemm", ["d_act", "wpf", "bpf"], ["q_raw" if blur is not None else "q"]))
+    if blur is not None:  # the 3x3 filter of the dense graph, on the clamped neighbours: (S, D) -> (K, D)
+        acc = None
+        for j in range(9):
+            inits += [numpy_helper.from_array(np.array(j, np.int64), f"btap{j}"),
+                      numpy_helper.from_array(np.ascontiguousarray(blur[:, j], np.float32), f"wb{j}")]
+            nodes += [helper.make_node("Gather", ["btaps", f"btap{j}"], [f"bidx{j}"], axis=0),
+                      helper.make_node("Gather", ["q_raw", f"bidx{j}"], [f"bg{j}"], axis=0),
+                      helper.make_node("Mul", [f"bg{j}", f"wb{j}"], [f"bm{j}"])]
+            if acc is not None:
+                nodes.append(helper.make_node("Add", [acc, f"bm{j}"], [f"bs{j}"]))
+            acc = f"bm{j}" if acc is None else f"bs{j}"
+        nodes.append(helper.make_node("Identity", [acc], ["q"]))
+    nodes += [helper.make_node("ReduceL2", ["q", "axis1"], ["q_norm"], keepdims=1),
               helper.make_node("Max", ["q_norm", "eps"], ["q_den"]),
               helper.make_node("Div", ["q", "q_den"], ["cell_desc"]),  # (K, D) as the dense map's cells
               # bilinear sampling (extract.detect.interpolate_corners): the four corners of each point, blended
@@ -232,9 +315,10 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float) -> bytes:
     graph = helper.make_graph(
         nodes, "astrofeat_descriptor_cells",
         [helper.make_tensor_value_info("feat_cells", TensorProto.FLOAT, ["cells", c]),
-         helper.make_tensor_value_info("taps", TensorProto.INT64, [k * k, "keypoint_cells"]),
+         helper.make_tensor_value_info("taps", TensorProto.INT64, [k * k, "head_cells"]),
          helper.make_tensor_value_info("corners", TensorProto.INT64, [4, "keypoints"]),
-         helper.make_tensor_value_info("weights", TensorProto.FLOAT, [4, "keypoints", 1])],
+         helper.make_tensor_value_info("weights", TensorProto.FLOAT, [4, "keypoints", 1])]
+        + ([helper.make_tensor_value_info("btaps", TensorProto.INT64, [9, "keypoint_cells"])] if blur is not None else []),
         [helper.make_tensor_value_info("desc", TensorProto.FLOAT, ["keypoints", wf.shape[0]])], inits)
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     onnx.checker.check_model(proto)
@@ -254,14 +338,17 @@ def _copy_activation(act, x: str, y: str, prefix: str, inits: list) -> list:
     return [copy]
 
 
-def head_cells(xy: np.ndarray, stride: int, hs: int, ws: int, kernel: int) -> tuple[np.ndarray, ...]:
+def head_cells(xy: np.ndarray, stride: int, hs: int, ws: int, kernel: int, blur: bool = False
+               ) -> tuple[np.ndarray, ...]:
     """The cells bilinear sampling at level pixels ``xy (n, 2)`` reads and what the head needs for them.
 
-    Returns ``cells (K,)`` flat indices (row-major, into the ``hs x ws`` map) of the cells sampled,
+    Returns ``cells (S,)`` flat indices (row-major, into the ``hs x ws`` map) of the cells the head runs on,
     ``inputs (U,)`` flat indices of the cells whose expanded features the depthwise kernel reads,
-    ``taps (k*k, K)``: for tap j of cell i, the row of ``inputs`` it reads, or U outside the map, and
-    ``corners (4, n)``: the rows of ``cells`` of each point's four bilinear corners (00, 01, 10, 11),
-    with the weights ``fu, fv (n,)`` of :func:`~astrofeat.extract.detect.bilinear_cells`.
+    ``taps (k*k, S)``: for tap j of cell i, the row of ``inputs`` it reads, or U outside the map,
+    ``corners (4, n)``: the rows of the K sampled cells of each point's four bilinear corners (00, 01, 10,
+    11), the weights ``fu, fv (n,)`` of :func:`~astrofeat.extract.detect.bilinear_cells`, and ``btaps``:
+    None, or with ``blur`` ``(9, K)`` the rows of ``cells`` of each sampled cell's 3x3 neighbours (row-major,
+    clamped at the edges, as an edge-replicating pad) while ``cells`` are those neighbourhoods' S cells.
     """
     from astrofeat.extract.detect import bilinear_cells
 
@@ -272,6 +359,17 @@ def head_cells(xy: np.ndarray, stride: int, hs: int, ws: int, kernel: int) -> tu
     cells = np.flatnonzero(mark)
     row = np.zeros(hs * ws + 1, np.int64)
     row[cells] = np.arange(len(cells))
+    corners, btaps = row[corner_cells], None
+    if blur:
+        by, bx = np.divmod(cells, ws)
+        dy, dx = np.divmod(np.arange(9), 3)
+        near = (np.clip(by[None, :] + dy[:, None] - 1, 0, hs - 1) * ws
+                + np.clip(bx[None, :] + dx[:, None] - 1, 0, ws - 1))  # (9, K)
+        mark[:] = False
+        mark[near.ravel()] = True
+        cells = np.flatnonzero(mark)
+        row[cells] = np.arange(len(cells))
+        btaps = row[near]
     cy, cx = np.divmod(cells, ws)
     r = kernel // 2
     dy, dx = np.divmod(np.arange(kernel * kernel), kernel)
@@ -283,4 +381,4 @@ def head_cells(xy: np.ndarray, stride: int, hs: int, ws: int, kernel: int) -> tu
     inputs = np.flatnonzero(mark)
     in_row = np.full(hs * ws + 1, len(inputs), np.int64)
     in_row[inputs] = np.arange(len(inputs))
-    return cells, inputs, in_row[flat], row[corner_cells], fu, fv
+    return cells, inputs, in_row[flat], corners, fu, fv, btaps

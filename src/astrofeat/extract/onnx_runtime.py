@@ -179,13 +179,16 @@ class OnnxExtractor(DenseExtractor):
         c, hs, ws = feat.shape
         if len(xy) == 0:
             return np.zeros((0, self.cell_session.get_outputs()[0].shape[-1]), np.float32)
-        cells, inputs, taps, corners, fu, fv = head_cells(xy, self.stride, hs, ws, self.head.kernel)
+        cells, inputs, taps, corners, fu, fv, btaps = head_cells(xy, self.stride, hs, ws, self.head.kernel,
+                                                                 self.head.blur)
         rows = feat.reshape(c, hs * ws).take(inputs, axis=1).T  # (U, C); ORT copies a transposed view itself
         fu, fv = fu.astype(np.float32), fv.astype(np.float32)
         weights = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])[:, :, None]  # (4, n, 1)
         t, c0 = time.perf_counter(), time.process_time()
-        desc = self.cell_session.run(None, {"feat_cells": rows, "taps": taps, "corners": corners,
-                                            "weights": weights})[0]  # (n, D)
+        feeds = {"feat_cells": rows, "taps": taps, "corners": corners, "weights": weights}
+        if btaps is not None:
+            feeds["btaps"] = btaps
+        desc = self.cell_session.run(None, feeds)[0]  # (n, D)
         self.cell_run_seconds[0] += time.perf_counter() - t
         self.cell_run_seconds[1] += time.process_time() - c0
         return desc

@@ -28,6 +28,18 @@ from astrofeat.models.blocks import ACTIVATIONS, GIRB, ConvNormAct, GIRBConfig, 
 DET_HEADS = ("conv", "girb", "s4place")
 
 
+def blur_kernel(b: float, channels: int) -> torch.Tensor:
+    """The depthwise ``(channels, 1, 3, 3)`` kernel of ``[b, 1 - 2b, b]`` along each axis (outer product)."""
+    k = torch.tensor([b, 1.0 - 2.0 * b, b], dtype=torch.float32)
+    return torch.outer(k, k).expand(channels, 1, 3, 3).contiguous()
+
+
+def blur3(x: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+    """``x (B, C, h, w)`` filtered by the depthwise ``kernel (C, 1, 3, 3)``, edges replicated (so a constant
+    map stays constant)."""
+    return F.conv2d(F.pad(x, (1, 1, 1, 1), mode="replicate"), kernel.to(x.dtype), groups=x.shape[1])
+
+
 class FineDecoder(nn.Module):
     """A stride-4 decoder step (not in the paper; session 19, issue 14: the student lost ~5 points of
     validation M-Score in its descriptors and ~3 in the place of its keypoints inside the 8x8 cell, both
@@ -82,7 +94,10 @@ class LafeConfig:
     depthwise stride 2, hard-swish, 1x1, BN, bilinear upsampling), so each cell's descriptor sees about twice
     the image extent, for scale changes; the BN scale starts at 0, so a LAFE without it starts unchanged.
     ``fine`` (not in the paper; needs a stride-4 stem and ``det_head="conv"``): the stride-4 decoder
-    :class:`FineDecoder` of width ``fine_width``; the descriptor map's stride becomes 4."""
+    :class:`FineDecoder` of width ``fine_width``; the descriptor map's stride becomes 4. ``desc_blur`` (not in
+    the paper; a fixed filter, no weights): the stride-8 descriptor map (before normalisation) is smoothed by
+    the separable kernel ``[b, 1 - 2b, b]`` (edges replicated); ``b = 1/8`` is what averaging the bilinearly
+    read map over each 8x8 cell does (``tools/val_score.py --pool 8``)."""
 
     backbone: str = "mn3"
     desc_se: bool = False
@@ -98,6 +113,7 @@ class LafeConfig:
     desc_context: bool = False
     fine: bool = False
     fine_width: int = 32
+    desc_blur: float = 0.0
 
 
 def descriptor_girb(backbone: str, c_in: int, cfg: LafeConfig) -> GIRBConfig:
@@ -156,6 +172,10 @@ class LAFE(DenseFeatureNet):
             nn.init.zeros_(self.context[1][1].weight)  # the context starts switched off
         self.descriptor = nn.Sequential(GIRB(descriptor_girb(cfg.backbone, c, cfg)),
                                         nn.Conv2d(cfg.desc_channels, cfg.descriptor_dim, 1))
+        if not 0.0 <= cfg.desc_blur < 0.5:
+            raise ValueError(f"LAFE desc_blur must be in [0, 0.5), got {cfg.desc_blur}")
+        if cfg.desc_blur:  # fixed, not a weight: not in the state dict, so any LAFE's weights load
+            self.register_buffer("blur", blur_kernel(cfg.desc_blur, cfg.descriptor_dim), persistent=False)
         self.fine = None
         if cfg.fine:
             if cfg.stem not in STRIDE4_STEMS or cfg.det_head != "conv":
@@ -184,6 +204,8 @@ class LAFE(DenseFeatureNet):
         if self.context is not None:  # (B, C, H/16, W/16) -> (B, C, H/8, W/8), added to the head's input
             g = f + F.interpolate(self.context(f), size=f.shape[-2:], mode="bilinear", align_corners=False)
         des = self.descriptor(g)
+        if self.config.desc_blur:
+            des = blur3(des, self.blur)
         if self.fine is not None:  # (B, D, H/4, W/4) and a logit offset per pixel of each 4x4 cell
             des, place = self.fine(f4, f, des)
             det_logits = det_logits + place
