@@ -8,6 +8,7 @@ import json
 import math
 import os
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -778,6 +779,21 @@ def test_head_transfer_prunes_the_descriptor_head_and_learns_the_old_descriptors
     with torch.no_grad():
         torch.testing.assert_close(again(x)["des"], net(x)["des"])
     assert again.config.desc_expansion == 3
+    # --unblur: a filtered source's head folded into one without the filter, at the source's own expansion
+    shipped = load("lafe").eval()  # trained: a random network's descriptors are nearly one constant vector
+    blurred = build("lafe", replace(shipped.config, desc_blur=0.125)).eval()
+    blurred.load_state_dict(shipped.state_dict())
+    with pytest.raises(ValueError, match="no descriptor filter"):
+        head_transfer_model(shipped, 3, crops, unblur=True)
+    log = []
+    folded = transfer_head(blurred, bank, expansion=3, steps=60, batch=4, lr=3e-3, progress=False, log=log,
+                           unblur=True)
+    assert folded.config.desc_blur == 0.0 and folded.config.desc_expansion == 3 and log[-1][2] > log[0][2]
+    with torch.no_grad():
+        want = blurred(crops[:2])["des"]
+        cos_folded = (folded(crops[:2])["des"] * want).sum(1).mean()
+        cos_plain = (shipped(crops[:2])["des"] * want).sum(1).mean()
+    assert cos_folded > cos_plain  # nearer the filtered map than the unfiltered head it started from
 
 
 def test_a_det_block_starts_as_the_identity_from_a_lafe_without_one(tiny, teacher, tmp_path):

@@ -146,6 +146,9 @@ def head_transfer_cmd(
     lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate (cosine decay)"),
     threads: int = typer.Option(0, "--threads", help="torch threads (0 = torch's default)"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
+    unblur: bool = typer.Option(False, "--unblur", help="fold SOURCE's descriptor filter (model.config.desc_blur) "
+                                                        "into the new head: it learns the filtered descriptors "
+                                                        "and the result has no filter; EXPANSION may equal SOURCE's"),
 ) -> None:
     """Make the cheaper-head LAFE (model.config.desc_expansion=EXPANSION) of SOURCE: the source's most
     important hidden channels of the descriptor head kept, then the head trained to reproduce SOURCE's dense
@@ -155,10 +158,11 @@ def head_transfer_cmd(
     net = _transfer(
         "head-transfer", source, out, threads, "mean cosine",
         lambda src, log: transfer_head(src, bank, expansion=expansion, steps=steps, batch=batch, lr=lr,
-                                       progress=progress, log=log),
-        lambda log: (f"head-transfer from {source}: descriptor GIRB pruned to expansion {expansion} and regressed "
+                                       progress=progress, log=log, unblur=unblur),
+        lambda log: (f"head-transfer from {source}: descriptor GIRB pruned to expansion {expansion}"
+                     f"{' without the source filter (--unblur)' if unblur else ''} and regressed "
                      f"on {bank} for {steps} steps of {batch} crops, lr {lr}; final mean cosine to the source's "
-                     f"descriptors {log[-1][2]:.4f}"), steps)
+                     f"{'filtered ' if unblur else ''}descriptors {log[-1][2]:.4f}"), steps)
     typer.echo(f"{out}: LAFE with descriptor expansion {expansion} ({sum(p.numel() for p in net.parameters())} "
                f"parameters)")
 

@@ -15,6 +15,11 @@ only the head trains, the backbone frozen, to reproduce the old dense descriptor
 which is the quantity bilinear sampling reads (sec. III-D). The cell graph's cost (Fig. 3 head on the
 keypoints' cells, extract/onnx_head.py) is linear in the hidden width, so expansion 3 halves it. The
 result is a checkpoint for ``train.init``; a distillation from the bank can train all of it afterwards.
+
+``--unblur`` (session 19) folds a source's fixed descriptor filter (``desc_blur``) into the head: the new
+LAFE has no filter and its head learns the source's *filtered* descriptors, so the smoother map costs no
+cell-graph work at deployment (the filter needs each sampled cell's 3x3 neighbours, ~2.5x the cells). The
+expansion may then equal the source's (every channel kept, nothing pruned).
 """
 from __future__ import annotations
 
@@ -49,10 +54,12 @@ def channel_importance(source, images: torch.Tensor) -> torch.Tensor:
         return act.abs().mean(dim=(0, 2, 3)) * torch.linalg.vector_norm(_folded_linear_end(source.descriptor), dim=0)
 
 
-def head_transfer_model(source, expansion: int, images: torch.Tensor) -> tuple[nn.Module, torch.Tensor]:
-    """``(new, kept)``: the LAFE of ``source``'s config with ``desc_expansion=expansion``, every weight
-    outside the descriptor GIRB copied, the GIRB's hidden channels the ``C_in * expansion`` most important of
-    the source's (:func:`channel_importance` on ``images``), ``kept`` their indices (sorted)."""
+def head_transfer_model(source, expansion: int, images: torch.Tensor, unblur: bool = False
+                        ) -> tuple[nn.Module, torch.Tensor]:
+    """``(new, kept)``: the LAFE of ``source``'s config with ``desc_expansion=expansion`` (and, with
+    ``unblur``, no ``desc_blur``), every weight outside the descriptor GIRB copied, the GIRB's hidden channels
+    the ``C_in * expansion`` most important of the source's (:func:`channel_importance` on ``images``),
+    ``kept`` their indices (sorted)."""
     from astrofeat.models.registry import build
 
     cfg = getattr(source, "config", None)
@@ -64,10 +71,16 @@ def head_transfer_model(source, expansion: int, images: torch.Tensor) -> tuple[n
     if cfg.desc_se:
         raise ValueError("head-transfer: the source's descriptor head has squeeze-excitation; pruning it is not "
                          "supported")
-    if not 2 <= expansion < cfg.desc_expansion:
-        raise ValueError(f"head-transfer: expansion must be in [2, {cfg.desc_expansion - 1}] (below the source's "
-                         f"{cfg.desc_expansion}; 1 leaves no expansion conv), got {expansion}")
-    new = build(source.arch_name, replace(cfg, desc_expansion=expansion))
+    if unblur and not getattr(cfg, "desc_blur", 0.0):
+        raise ValueError("head-transfer --unblur: the source has no descriptor filter (model.config.desc_blur)")
+    top = cfg.desc_expansion if unblur else cfg.desc_expansion - 1
+    if not 2 <= expansion <= top:
+        raise ValueError(f"head-transfer: expansion must be in [2, {top}] ({'at most' if unblur else 'below'} the "
+                         f"source's {cfg.desc_expansion}; 1 leaves no expansion conv), got {expansion}")
+    new_cfg = replace(cfg, desc_expansion=expansion)
+    if unblur:
+        new_cfg = replace(new_cfg, desc_blur=0.0)
+    new = build(source.arch_name, new_cfg)
     c_exp = new.descriptor[0].cfg.expanded_channels
     kept = torch.sort(torch.topk(channel_importance(source, images), c_exp).indices).values
     state = new.state_dict()
@@ -97,7 +110,8 @@ def _cosine_loss(new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
 
 
 def transfer_head(source, bank: str | Path, expansion: int = 3, steps: int = 3000, batch: int = 16,
-                  lr: float = 1e-3, seed: int = 0, progress: bool = True, log: list | None = None) -> nn.Module:
+                  lr: float = 1e-3, seed: int = 0, progress: bool = True, log: list | None = None,
+                  unblur: bool = False) -> nn.Module:
     """Prune (:func:`head_transfer_model`, importance on 64 bank crops) and train the new descriptor head on
     the bank's crops (``image``, (N, 1, c, c) float16; Adam, cosine decay to 0.01 lr, the backbone and the
     detection head frozen and left bit-identical, BN statistics of the head fixed). Returns the new network in
@@ -108,14 +122,17 @@ def transfer_head(source, bank: str | Path, expansion: int = 3, steps: int = 300
     images = open_bank(bank)[1]["image"]
     rng = np.random.default_rng(seed)
     source = source.eval()
-    new, _ = head_transfer_model(source, expansion, bank_crops(images, 64, rng))
+    new, _ = head_transfer_model(source, expansion, bank_crops(images, 64, rng), unblur=unblur)
     new.eval()  # the head's BN keeps the pruned channels' running statistics
     head = new.descriptor
+    from astrofeat.models.lafe import blur3
 
     def loss_of(x: torch.Tensor, logged: bool):
         with torch.no_grad():
             f = source.backbone(x)
             target = source.descriptor(f)
+            if getattr(source, "blur", None) is not None:  # the source's map as it is read (its filter applied)
+                target = blur3(target, source.blur)
         loss = _cosine_loss(head(f), target)
         value = float(loss.detach()) if logged else 0.0
         return loss, ((value, 1.0 - value) if logged else None)
