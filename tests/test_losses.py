@@ -831,3 +831,22 @@ def test_scale_view_reads_the_teachers_peaks_where_the_resized_image_has_them():
     for bad in (dict(scale_views=1.5), dict(scale_views=0.5), dict(scale_views=-0.1)):
         with pytest.raises(ValueError, match="scale_views"):
             DistillLossConfig(**bad)
+
+
+def test_descriptor_jitter_reads_the_map_near_the_peak_only():
+    """descriptor_jitter=j: the student's map is read within j pixels of each peak: a constant map reads the
+    same as without jitter, a varying one differently."""
+    from astrofeat.losses import DistillLossConfig
+    from astrofeat.losses.distill import sample_at_peaks
+
+    torch.manual_seed(0)
+    index = torch.full((1, 1, 4, 4), 3 * 8 + 3)  # every cell's peak at its pixel (3, 3): centre is (3.5, 3.5)
+    flat = F.normalize(torch.randn(1, 8, 1, 1), dim=1).expand(1, 8, 4, 4).contiguous()
+    assert torch.allclose(sample_at_peaks(flat, index, 8, jitter=2.0), sample_at_peaks(flat, index, 8), atol=1e-6)
+    varied = F.normalize(torch.randn(1, 8, 4, 4), dim=1)
+    a, b = sample_at_peaks(varied, index, 8, jitter=2.0), sample_at_peaks(varied, index, 8)
+    assert 1e-4 < float((a - b).abs().max()) < 1.0
+    with pytest.raises(ValueError, match="descriptor_jitter"):
+        DistillLossConfig(descriptor_jitter=-1.0)
+    with pytest.raises(ValueError, match="descriptor_jitter"):
+        DistillLossConfig(descriptor_jitter=2.0, descriptor_sampling="cell")

@@ -84,6 +84,12 @@ contrasts the view's descriptors with the student's own at the same peaks of the
 instead of the teacher's, which is what matching across scales compares. The trainer runs the view
 with the normalisation layers' running statistics frozen, so evaluation normalises as for the main view.
 
+Jitter (``descriptor_jitter = j > 0`` pixels; not in the paper; session 19): the student's descriptor is read
+at ``p*_c + u``, ``u`` uniform in ``[-j, j]²`` drawn anew per cell and step, in both views. Matching reads two
+views at keypoints that are found again a pixel or two apart, but the terms above ask the map only at the exact
+peak; a fixed 3x3 smoothing of the trained student's stride-8 map raised held-out M-Score by 1.6 / 0.9 / 0.5
+points (LAFE ``desc_blur``), and training with that filter in place trained the gain away again.
+
 ``w1`` and ``w2`` are ``nn.Parameter`` scalars (initialised to 0, as the paper's multitask
 weights); pass this module's parameters to the optimiser together with the student's. The teacher
 outputs are detached. The student's dense descriptors must be unit vectors (the model's ``des``);
@@ -144,6 +150,10 @@ class DistillLossConfig:
     # what the view's descriptors are contrasted with: the teacher's descriptors ('teacher') or the student's
     # own on the original (detached, 'student': matching compares the student with itself across scales)
     scale_target: str = "teacher"
+    # the student's descriptor is read this many pixels (at most, uniform per axis) away from the teacher's peak
+    # (0 = at the peak; module docstring, "Jitter"): a keypoint found again in another view is not at exactly
+    # the same pixel, so the map should not change within that distance
+    descriptor_jitter: float = 0.0
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple[str, ...]) -> None:
@@ -159,6 +169,11 @@ class DistillLossConfig:
         one_of("presence", ("bce", "logodds"))
         one_of("location", ("score", "odds"))
         one_of("scale_target", ("teacher", "student"))
+        if self.descriptor_jitter < 0:
+            raise ValueError(f"loss.config.descriptor_jitter must be >= 0 pixels, got {self.descriptor_jitter}")
+        if self.descriptor_jitter and self.descriptor_sampling != "bilinear":
+            raise ValueError("loss.config.descriptor_jitter reads the map between cells: it needs "
+                             "descriptor_sampling='bilinear'")
         if self.cell < 0:
             raise ValueError(f"loss.config.cell must be 0 (the descriptor stride) or a cell side, got {self.cell}")
         if not 0.0 < self.location_top <= 1.0:
@@ -234,7 +249,7 @@ def peak_grid(index: Tensor, cell: int) -> Tensor:
     return torch.stack([gx, gy], dim=-1)
 
 
-def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int) -> Tensor:
+def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int, jitter: float = 0.0) -> Tensor:
     """The student's coarse descriptors ``des_s (B, D, h', w')`` read bilinearly at each cell's peak
     ``index (B, 1, h, w)`` (:func:`peak_grid`; ``h', w' = h, w`` for the student's own image, other
     sizes for a resized copy), unit length ``(B, D, h, w)``.
@@ -243,8 +258,11 @@ def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int) -> Tensor:
     on pixel ``s k + (s - 1) / 2``; ``grid_sample`` with ``align_corners=False`` and border padding maps
     pixel ``x`` of the ``s w``-wide input to map coordinate ``(x + 0.5) / s - 0.5``, clipped at the edges.
     """
-    out = F.grid_sample(loss_dtype(des_s), peak_grid(index, cell), mode="bilinear", padding_mode="border",
-                        align_corners=False)
+    grid = peak_grid(index, cell)
+    if jitter:  # up to ``jitter`` input pixels along each axis: 2 j / (cell * w) in grid units
+        size = torch.tensor([index.shape[3] * cell, index.shape[2] * cell], dtype=grid.dtype, device=grid.device)
+        grid = grid + (torch.rand_like(grid) * 2.0 - 1.0) * (2.0 * jitter / size)
+    out = F.grid_sample(loss_dtype(des_s), grid, mode="bilinear", padding_mode="border", align_corners=False)
     return F.normalize(out, dim=1)
 
 
@@ -376,7 +394,8 @@ class DistillLoss(nn.Module):
                     ) -> tuple[Tensor, Tensor]:
         """``L_scale``'s descriptor and detection terms on the rescaled view (module docstring)."""
         des_v, det_v = unpack_output(view, "view", ("des", "det"))
-        descriptor = infonce_per_image(sample_at_peaks(des_v, t_idx, cell), target_des, held, self.config.temperature)
+        descriptor = infonce_per_image(sample_at_peaks(des_v, t_idx, cell, self.config.descriptor_jitter), target_des,
+                                       held, self.config.temperature)
         near = F.max_pool2d(loss_dtype(det_v), 3, stride=1, padding=1)
         k = F.grid_sample(near, peak_grid(t_idx, cell), mode="bilinear", padding_mode="border", align_corners=False)
         clip = (LOGODDS_MIN, LOGODDS_MAX)
@@ -444,7 +463,7 @@ class DistillLoss(nn.Module):
         """The descriptor and detection terms of eq. 13 (or of the options above)."""
         cfg = self.config
         if cfg.descriptor_sampling == "bilinear":
-            student_des = sample_at_peaks(des_s, t_idx, cell)
+            student_des = sample_at_peaks(des_s, t_idx, cell, cfg.descriptor_jitter)
         else:
             student_des = loss_dtype(des_s)
         if cfg.descriptor_loss == "infonce":
