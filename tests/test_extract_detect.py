@@ -120,6 +120,26 @@ def test_dense_extractor_finds_the_dots_at_single_scale():
     assert cfg["stride"] == 8 and cfg["detect"]["pyramid"] is False and len(cfg["weights_sha256"]) == 64
 
 
+def test_extractor_config_names_settings_that_hold_no_weights(tmp_path):
+    """LAFE's desc_blur changes the features but no weight: the extractor's config (the feature cache's key)
+    tells the two apart, so cached features of one are refused for the other."""
+    from dataclasses import replace
+
+    from astrofeat.extract.feature_file import FeatureCacheError, FeatureFile
+    from astrofeat.models.registry import build
+
+    plain = build("lafe").eval()
+    blurred = build("lafe", replace(plain.config, desc_blur=0.125)).eval()
+    blurred.load_state_dict(plain.state_dict())
+    a, b = DenseExtractor(plain, DetectConfig(pyramid=False)), DenseExtractor(blurred, DetectConfig(pyramid=False))
+    assert a.config()["weights_sha256"] == b.config()["weights_sha256"]
+    assert a.config()["model_config"]["desc_blur"] == 0.0 and b.config()["model_config"]["desc_blur"] == 0.125
+    with FeatureFile(tmp_path / "f.h5", a.config()):
+        pass
+    with pytest.raises(FeatureCacheError, match="another configuration"):
+        FeatureFile(tmp_path / "f.h5", b.config())
+
+
 def test_dense_extractor_pyramid_keeps_scales_and_the_budget():
     rng = np.random.default_rng(1)
     img = np.zeros((256, 256), np.float32)

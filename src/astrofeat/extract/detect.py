@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import math
 import threading
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, is_dataclass
 
 import numpy as np
 
@@ -332,9 +332,13 @@ class DenseExtractor:
             from astrofeat.models.registry import weights_fingerprint
 
             self._fingerprint = weights_fingerprint(self.model) if self.model is not None else ""
-        return {"type": "dense", "name": self.name, "model": type(self.model).__name__,
-                "weights_sha256": self._fingerprint, "stride": self.stride, "size_multiple": self.size_multiple,
-                "multiscale": self.multiscale, "descriptor_metric": "l2", "detect": asdict(self.cfg)}
+        cfg = {"type": "dense", "name": self.name, "model": type(self.model).__name__,
+               "weights_sha256": self._fingerprint, "stride": self.stride, "size_multiple": self.size_multiple,
+               "multiscale": self.multiscale, "descriptor_metric": "l2", "detect": asdict(self.cfg)}
+        arch = getattr(self.model, "config", None)
+        if is_dataclass(arch):  # settings without weights (LAFE's desc_blur) change the features too
+            cfg["model_config"] = asdict(arch)
+        return cfg
 
     def dense_maps(self, image: np.ndarray) -> dict[str, np.ndarray]:
         """Network maps of one (H, W) float32 image whose sides are multiples of ``size_multiple``:
