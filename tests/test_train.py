@@ -780,9 +780,11 @@ def test_head_transfer_prunes_the_descriptor_head_and_learns_the_old_descriptors
         torch.testing.assert_close(again(x)["des"], net(x)["des"])
     assert again.config.desc_expansion == 3
     # --unblur: a filtered source's head folded into one without the filter, at the source's own expansion
-    shipped = load("lafe").eval()  # trained: a random network's descriptors are nearly one constant vector
-    blurred = build("lafe", replace(shipped.config, desc_blur=0.125)).eval()
-    blurred.load_state_dict(shipped.state_dict())
+    trained = load("lafe")  # trained: a random network's descriptors are nearly one constant vector
+    shipped = build("lafe", replace(trained.config, desc_blur=0.0)).eval()  # the same weights without a filter
+    shipped.load_state_dict(trained.state_dict())
+    blurred = build("lafe", replace(trained.config, desc_blur=0.125)).eval()
+    blurred.load_state_dict(trained.state_dict())
     with pytest.raises(ValueError, match="no descriptor filter"):
         head_transfer_model(shipped, 3, crops, unblur=True)
     log = []
