@@ -277,30 +277,13 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float, blur=None) -
     nodes = [helper.make_node("Gemm", ["feat_cells", "we", "be"], ["e_lin"])]
     nodes += _copy_activation(act1, "e_lin", "e_act", "a1", inits)
     nodes.append(helper.make_node("Concat", ["e_act", "zero_row"], ["e_pad"], axis=0))
-    acc = None
-    for j in range(k * k):  # tap j = (dy, dx) of the depthwise kernel, row-major
-        inits += [numpy_helper.from_array(np.array(j, np.int64), f"tap{j}"),
-                  numpy_helper.from_array(np.ascontiguousarray(wd[:, 0, j // k, j % k], np.float32), f"wd{j}")]
-        nodes += [helper.make_node("Gather", ["taps", f"tap{j}"], [f"idx{j}"], axis=0),
-                  helper.make_node("Gather", ["e_pad", f"idx{j}"], [f"g{j}"], axis=0),
-                  helper.make_node("Mul", [f"g{j}", f"wd{j}"], [f"m{j}"])]
-        if acc is not None:
-            nodes.append(helper.make_node("Add", [acc, f"m{j}"], [f"s{j}"]))
-        acc = f"m{j}" if acc is None else f"s{j}"
+    # tap j = (dy, dx) of the depthwise kernel, row-major
+    acc = _tap_sum("taps", "e_pad", [wd[:, 0, j // k, j % k] for j in range(k * k)], "", nodes, inits)
     nodes.append(helper.make_node("Add", [acc, "bd"], ["d_lin"]))
     nodes += _copy_activation(act2, "d_lin", "d_act", "a2", inits)
     nodes.append(helper.make_node("Gemm", ["d_act", "wpf", "bpf"], ["q_raw" if blur is not None else "q"]))
     if blur is not None:  # the 3x3 filter of the dense graph, on the clamped neighbours: (S, D) -> (K, D)
-        acc = None
-        for j in range(9):
-            inits += [numpy_helper.from_array(np.array(j, np.int64), f"btap{j}"),
-                      numpy_helper.from_array(np.ascontiguousarray(blur[:, j], np.float32), f"wb{j}")]
-            nodes += [helper.make_node("Gather", ["btaps", f"btap{j}"], [f"bidx{j}"], axis=0),
-                      helper.make_node("Gather", ["q_raw", f"bidx{j}"], [f"bg{j}"], axis=0),
-                      helper.make_node("Mul", [f"bg{j}", f"wb{j}"], [f"bm{j}"])]
-            if acc is not None:
-                nodes.append(helper.make_node("Add", [acc, f"bm{j}"], [f"bs{j}"]))
-            acc = f"bm{j}" if acc is None else f"bs{j}"
+        acc = _tap_sum("btaps", "q_raw", [blur[:, j] for j in range(9)], "b", nodes, inits)
         nodes.append(helper.make_node("Identity", [acc], ["q"]))
     nodes += [helper.make_node("ReduceL2", ["q", "axis1"], ["q_norm"], keepdims=1),
               helper.make_node("Max", ["q_norm", "eps"], ["q_den"]),
@@ -323,6 +306,24 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float, blur=None) -
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     onnx.checker.check_model(proto)
     return proto.SerializeToString()
+
+
+def _tap_sum(taps: str, rows: str, weights: list, prefix: str, nodes: list, inits: list) -> str:
+    """Append to ``nodes`` the sum over taps j of ``rows[taps[j]] * weights[j]`` (a per-channel weight each):
+    one Gather of the tap's row indices, one of the rows, one Mul and an Add per tap. Returns the sum's name."""
+    from onnx import helper, numpy_helper
+
+    acc = None
+    for j, w in enumerate(weights):
+        inits += [numpy_helper.from_array(np.array(j, np.int64), f"{prefix}tap{j}"),
+                  numpy_helper.from_array(np.ascontiguousarray(w, np.float32), f"{prefix}w{j}")]
+        nodes += [helper.make_node("Gather", [taps, f"{prefix}tap{j}"], [f"{prefix}idx{j}"], axis=0),
+                  helper.make_node("Gather", [rows, f"{prefix}idx{j}"], [f"{prefix}g{j}"], axis=0),
+                  helper.make_node("Mul", [f"{prefix}g{j}", f"{prefix}w{j}"], [f"{prefix}m{j}"])]
+        if acc is not None:
+            nodes.append(helper.make_node("Add", [acc, f"{prefix}m{j}"], [f"{prefix}s{j}"]))
+        acc = f"{prefix}m{j}" if acc is None else f"{prefix}s{j}"
+    return acc
 
 
 def _copy_activation(act, x: str, y: str, prefix: str, inits: list) -> list:
