@@ -850,3 +850,32 @@ def test_descriptor_jitter_reads_the_map_near_the_peak_only():
         DistillLossConfig(descriptor_jitter=-1.0)
     with pytest.raises(ValueError, match="descriptor_jitter"):
         DistillLossConfig(descriptor_jitter=2.0, descriptor_sampling="cell")
+
+
+def test_shifted_view_is_read_at_the_moved_peaks():
+    """shift_views: a view translated by whole pixels (train/loop.py shift_image) read with the offset the trainer
+    passes gives the original's descriptors at the peaks; without the offset it does not. The option needs a
+    scale view."""
+    from astrofeat.losses import DistillLossConfig
+    from astrofeat.losses.distill import sample_at_peaks
+    from astrofeat.train.loop import shift_image
+
+    torch.manual_seed(0)
+    dot = torch.zeros(1, 1, 6, 7)
+    dot[0, 0, 2, 3] = 1.0
+    assert shift_image(dot, 2, -1)[0, 0, 1, 5] == 1.0 and shift_image(dot, 2, -1).sum() == 1.0
+    des = F.normalize(torch.randn(1, 8, 32, 32), dim=1)  # a stride-1 map: 4 x 4 cells of 8 px
+    index = torch.randint(0, 64, (1, 1, 4, 4))
+    index[:, :, 0, :] = 4 * 8 + 4  # keep the peaks 3+ px inside the image, where no edge is replicated
+    index[:, :, -1, :] = 3 * 8 + 3
+    index[:, :, :, 0] = 3 * 8 + 4
+    index[:, :, :, -1] = 4 * 8 + 3
+    dx, dy = 3, -2
+    moved = shift_image(des, dx, dy)
+    offset = torch.tensor([2.0 * dx / 32, 2.0 * dy / 32])
+    want = sample_at_peaks(des, index, 8)
+    assert torch.allclose(sample_at_peaks(moved, index, 8, offset=offset), want, atol=1e-5)
+    assert not torch.allclose(sample_at_peaks(moved, index, 8), want, atol=1e-2)
+    with pytest.raises(ValueError, match="shift_views"):
+        DistillLossConfig(detection_target="cell", descriptor_target="peak", descriptor_sampling="bilinear",
+                          descriptor_cells="held", descriptor_loss="infonce", shift_views=4)

@@ -659,6 +659,25 @@ def test_fine_lafe_distils_from_a_bank_and_from_a_live_teacher(tiny, teacher, tm
         assert len(rows) == 3 and all(math.isfinite(float(r["total"])) for r in rows)
 
 
+def test_shifted_scale_views_train_and_carry_their_offset(tiny, teacher, tmp_path):
+    """loss.config.shift_views: the scale view is translated by whole pixels and the loss is told by how much
+    (the view's ``offset`` in grid units, at most n pixels); three steps from a bank train with finite terms."""
+    from astrofeat.train.teacher_bank import build_bank
+
+    bank = tmp_path / "bank"
+    build_bank(config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS), bank, 3, progress=False)
+    run = Trainer(config(tiny, "lafe", "distill", steps=3, teacher=teacher, **CELL_LOSS,
+                         **{"distill.bank": str(bank), "train.val_every": 100, "loss.config.scale_views": 0.5,
+                            "loss.config.shift_views": 4}), tmp_path / "run")
+    view = run._scale_view(torch.rand(2, 1, 64, 64))
+    h, w = view["des"].shape[-2] * 8, view["des"].shape[-1] * 8
+    dx, dy = float(view["offset"][0]) * w / 2, float(view["offset"][1]) * h / 2
+    assert abs(dx - round(dx)) < 1e-4 and abs(dy - round(dy)) < 1e-4 and max(abs(dx), abs(dy)) <= 4
+    run.fit()
+    rows = list(csv.DictReader(open(tmp_path / "run" / "train.csv")))
+    assert run.step == 3 and all(math.isfinite(float(r["total"])) for r in rows)
+
+
 def test_stem_transfer_keeps_the_rest_and_learns_the_old_stride4_features(tiny, teacher, tmp_path):
     """`stem-transfer`: the s4-stem LAFE holds the source's stride-8 blocks and heads bit for bit, its
     stem learns the source's stride-4 features from the bank's crops (error falls), and the result is

@@ -90,6 +90,12 @@ views at keypoints that are found again a pixel or two apart, but the terms abov
 peak; a fixed 3x3 smoothing of the trained student's stride-8 map raised held-out M-Score by 1.6 / 0.9 / 0.5
 points (LAFE ``desc_blur``), and training with that filter in place trained the gain away again.
 
+Shifted views (``shift_views = n > 0`` pixels, with ``scale_views``; not in the paper; session 19): the trainer
+also translates the resized view by ``(dx, dy)``, whole pixels uniform in ``[-n, n]``, edges replicated, and the view
+terms read it at the peaks moved by the same amount (the view dict's ``offset``, in grid units). In two camera images
+the same surface point falls at different phases of the student's 8-pixel grid; a fixed smoothing of the stride-8
+map (LAFE ``desc_blur``) gained on every held-out subset, which says the map changes with that phase.
+
 ``w1`` and ``w2`` are ``nn.Parameter`` scalars (initialised to 0, as the paper's multitask
 weights); pass this module's parameters to the optimiser together with the student's. The teacher
 outputs are detached. The student's dense descriptors must be unit vectors (the model's ``des``);
@@ -150,6 +156,10 @@ class DistillLossConfig:
     # what the view's descriptors are contrasted with: the teacher's descriptors ('teacher') or the student's
     # own on the original (detached, 'student': matching compares the student with itself across scales)
     scale_target: str = "teacher"
+    # the scale view also translated by a whole number of pixels, uniform in [-shift_views, shift_views] per axis
+    # and step (module docstring, "Shifted views"; 0 = not shifted): the content lands at another phase of the
+    # student's 8-pixel grid, as in a second camera image
+    shift_views: int = 0
     # the student's descriptor is read this many pixels (at most, uniform per axis) away from the teacher's peak
     # (0 = at the peak; module docstring, "Jitter"): a keypoint found again in another view is not at exactly
     # the same pixel, so the map should not change within that distance
@@ -169,6 +179,9 @@ class DistillLossConfig:
         one_of("presence", ("bce", "logodds"))
         one_of("location", ("score", "odds"))
         one_of("scale_target", ("teacher", "student"))
+        if self.shift_views < 0 or (self.shift_views and not self.scale_views):
+            raise ValueError(f"loss.config.shift_views translates the scale view: it needs scale_views > 0 and a "
+                             f"shift >= 0 pixels, got shift_views={self.shift_views}, scale_views={self.scale_views}")
         if self.descriptor_jitter < 0:
             raise ValueError(f"loss.config.descriptor_jitter must be >= 0 pixels, got {self.descriptor_jitter}")
         if self.descriptor_jitter and self.descriptor_sampling != "bilinear":
@@ -249,7 +262,8 @@ def peak_grid(index: Tensor, cell: int) -> Tensor:
     return torch.stack([gx, gy], dim=-1)
 
 
-def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int, jitter: float = 0.0) -> Tensor:
+def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int, jitter: float = 0.0,
+                    offset: Tensor | None = None) -> Tensor:
     """The student's coarse descriptors ``des_s (B, D, h', w')`` read bilinearly at each cell's peak
     ``index (B, 1, h, w)`` (:func:`peak_grid`; ``h', w' = h, w`` for the student's own image, other
     sizes for a resized copy), unit length ``(B, D, h, w)``.
@@ -259,6 +273,8 @@ def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int, jitter: float = 0.0
     pixel ``x`` of the ``s w``-wide input to map coordinate ``(x + 0.5) / s - 0.5``, clipped at the edges.
     """
     grid = peak_grid(index, cell)
+    if offset is not None:  # (2,) grid units: the peaks moved with a shifted view
+        grid = grid + offset.to(grid.dtype).view(1, 1, 1, 2)
     if jitter:  # up to ``jitter`` input pixels along each axis: 2 j / (cell * w) in grid units
         size = torch.tensor([index.shape[3] * cell, index.shape[2] * cell], dtype=grid.dtype, device=grid.device)
         grid = grid + (torch.rand_like(grid) * 2.0 - 1.0) * (2.0 * jitter / size)
@@ -394,10 +410,12 @@ class DistillLoss(nn.Module):
                     ) -> tuple[Tensor, Tensor]:
         """``L_scale``'s descriptor and detection terms on the rescaled view (module docstring)."""
         des_v, det_v = unpack_output(view, "view", ("des", "det"))
-        descriptor = infonce_per_image(sample_at_peaks(des_v, t_idx, cell, self.config.descriptor_jitter), target_des,
-                                       held, self.config.temperature)
+        offset = view.get("offset")  # (2,) grid units, with shift_views
+        descriptor = infonce_per_image(sample_at_peaks(des_v, t_idx, cell, self.config.descriptor_jitter, offset),
+                                       target_des, held, self.config.temperature)
         near = F.max_pool2d(loss_dtype(det_v), 3, stride=1, padding=1)
-        k = F.grid_sample(near, peak_grid(t_idx, cell), mode="bilinear", padding_mode="border", align_corners=False)
+        grid = peak_grid(t_idx, cell) if offset is None else peak_grid(t_idx, cell) + offset.to(torch.float32).view(1, 1, 1, 2)
+        k = F.grid_sample(near, grid, mode="bilinear", padding_mode="border", align_corners=False)
         clip = (LOGODDS_MIN, LOGODDS_MAX)
         detection = (log_odds(k).clamp(*clip) - log_odds(t_max).clamp(*clip)).pow(2).mean()
         return descriptor, detection

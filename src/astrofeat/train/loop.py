@@ -342,8 +342,17 @@ class Trainer:
         size = (max(2 * m, round(h * s / m) * m), max(2 * m, round(w * s / m) * m))
         view = image if size == (h, w) else F.interpolate(image, size=size, mode="bilinear", antialias=True,
                                                           align_corners=False)
+        n = int(getattr(self.loss.config, "shift_views", 0) or 0)
+        offset = None
+        if n:  # content at (x, y) moves to (x + dx, y + dy), edges replicated; the peaks move as much
+            dx, dy = (int(v) for v in torch.randint(-n, n + 1, (2,), generator=self.generator))
+            view = shift_image(view, dx, dy)
+            offset = torch.tensor([2.0 * dx / size[1], 2.0 * dy / size[0]])  # grid units (align_corners=False)
         with self._autocast(), frozen_norm_statistics(self.model):
-            return self.net(self._prepare(view))
+            out = self.net(self._prepare(view))
+        if offset is not None:
+            out = {**out, "offset": offset.to(out["des"].device)}
+        return out
 
     def _all_finite(self, flag: bool) -> bool:
         if self.world_size == 1:
@@ -526,6 +535,15 @@ class Trainer:
             import torch.distributed as dist
 
             dist.barrier()
+
+
+def shift_image(image: torch.Tensor, dx: int, dy: int) -> torch.Tensor:
+    """``image (B, C, H, W)`` translated by whole pixels: output (x, y) = input (x - dx, y - dy), the edge rows and
+    columns replicated into what the shift uncovers."""
+    h, w = image.shape[-2:]
+    padded = F.pad(image, (max(dx, 0), max(-dx, 0), max(dy, 0), max(-dy, 0)), mode="replicate")
+    y0, x0 = max(-dy, 0), max(-dx, 0)
+    return padded[..., y0:y0 + h, x0:x0 + w]
 
 
 @contextlib.contextmanager
