@@ -249,7 +249,7 @@ def gather_at_peaks(des_t: Tensor, index: Tensor, cell: int) -> Tensor:
     return F.normalize(loss_dtype(picked), dim=1)
 
 
-def peak_grid(index: Tensor, cell: int) -> Tensor:
+def peak_grid(index: Tensor, cell: int, offset: Tensor | None = None) -> Tensor:
     """``grid_sample`` coordinates ``(B, h, w, 2)`` of each cell's peak ``index (B, 1, h, w)`` (pixel
     ``(cell r + k // cell, cell c + k % cell)`` of the ``cell h x cell w`` image), normalised to [-1, 1]
     with ``align_corners=False``: pixel ``x`` sits at ``2 (x + 0.5) / (cell w) - 1``, so the same grid
@@ -259,7 +259,10 @@ def peak_grid(index: Tensor, cell: int) -> Tensor:
     cols = torch.arange(w, device=index.device).view(1, 1, w) * cell + index[:, 0] % cell
     gx = (cols.to(torch.float32) + 0.5) / (w * cell) * 2.0 - 1.0
     gy = (rows.to(torch.float32) + 0.5) / (h * cell) * 2.0 - 1.0
-    return torch.stack([gx, gy], dim=-1)
+    grid = torch.stack([gx, gy], dim=-1)
+    if offset is not None:  # (2,) grid units: the peaks moved with a shifted view
+        grid = grid + offset.to(grid.dtype).view(1, 1, 1, 2)
+    return grid
 
 
 def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int, jitter: float = 0.0,
@@ -272,9 +275,7 @@ def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int, jitter: float = 0.0
     on pixel ``s k + (s - 1) / 2``; ``grid_sample`` with ``align_corners=False`` and border padding maps
     pixel ``x`` of the ``s w``-wide input to map coordinate ``(x + 0.5) / s - 0.5``, clipped at the edges.
     """
-    grid = peak_grid(index, cell)
-    if offset is not None:  # (2,) grid units: the peaks moved with a shifted view
-        grid = grid + offset.to(grid.dtype).view(1, 1, 1, 2)
+    grid = peak_grid(index, cell, offset)
     if jitter:  # up to ``jitter`` input pixels along each axis: 2 j / (cell * w) in grid units
         size = torch.tensor([index.shape[3] * cell, index.shape[2] * cell], dtype=grid.dtype, device=grid.device)
         grid = grid + (torch.rand_like(grid) * 2.0 - 1.0) * (2.0 * jitter / size)
@@ -414,8 +415,8 @@ class DistillLoss(nn.Module):
         descriptor = infonce_per_image(sample_at_peaks(des_v, t_idx, cell, self.config.descriptor_jitter, offset),
                                        target_des, held, self.config.temperature)
         near = F.max_pool2d(loss_dtype(det_v), 3, stride=1, padding=1)
-        grid = peak_grid(t_idx, cell) if offset is None else peak_grid(t_idx, cell) + offset.to(torch.float32).view(1, 1, 1, 2)
-        k = F.grid_sample(near, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        k = F.grid_sample(near, peak_grid(t_idx, cell, offset), mode="bilinear", padding_mode="border",
+                          align_corners=False)
         clip = (LOGODDS_MIN, LOGODDS_MAX)
         detection = (log_odds(k).clamp(*clip) - log_odds(t_max).clamp(*clip)).pow(2).mean()
         return descriptor, detection

@@ -192,6 +192,12 @@ class LAFE(DenseFeatureNet):
         new = {"girb": ("det_block.",), "s4place": ("place4.",)}.get(self.config.det_head, ())
         return new + (("context.",) if self.config.desc_context else ()) + (("fine.",) if self.config.fine else ())
 
+    def descriptor_map(self, g: torch.Tensor) -> torch.Tensor:
+        """The raw stride-8 descriptors ``(B, D, H/8, W/8)`` of the head's input ``g``, with ``desc_blur``'s
+        filter if set: the map extraction reads (before the L2 normalisation and any ``fine`` residual)."""
+        des = self.descriptor(g)
+        return blur3(des, self.blur) if self.config.desc_blur else des
+
     def forward(self, x: torch.Tensor, raw: bool = False) -> dict[str, torch.Tensor]:
         self.check_input(x)
         f = f4 = self.backbone[0](x)  # the stem's map; (B, C4, H/4, W/4) for a stride-4 stem
@@ -203,9 +209,7 @@ class LAFE(DenseFeatureNet):
         g = f
         if self.context is not None:  # (B, C, H/16, W/16) -> (B, C, H/8, W/8), added to the head's input
             g = f + F.interpolate(self.context(f), size=f.shape[-2:], mode="bilinear", align_corners=False)
-        des = self.descriptor(g)
-        if self.config.desc_blur:
-            des = blur3(des, self.blur)
+        des = self.descriptor_map(g)
         if self.fine is not None:  # (B, D, H/4, W/4) and a logit offset per pixel of each 4x4 cell
             des, place = self.fine(f4, f, des)
             det_logits = det_logits + place

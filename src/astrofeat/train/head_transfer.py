@@ -125,14 +125,11 @@ def transfer_head(source, bank: str | Path, expansion: int = 3, steps: int = 300
     new, _ = head_transfer_model(source, expansion, bank_crops(images, 64, rng), unblur=unblur)
     new.eval()  # the head's BN keeps the pruned channels' running statistics
     head = new.descriptor
-    from astrofeat.models.lafe import blur3
 
     def loss_of(x: torch.Tensor, logged: bool):
         with torch.no_grad():
             f = source.backbone(x)
-            target = source.descriptor(f)
-            if getattr(source, "blur", None) is not None:  # the source's map as it is read (its filter applied)
-                target = blur3(target, source.blur)
+            target = source.descriptor_map(f)  # as extraction reads it: with the source's filter, if any
         loss = _cosine_loss(head(f), target)
         value = float(loss.detach()) if logged else 0.0
         return loss, ((value, 1.0 - value) if logged else None)
