@@ -929,3 +929,76 @@ def test_light_fine_tuning_config_loads_and_starts_from_a_committed_checkpoint(n
     assert (root / cfg.train.init / "model.safetensors").is_file()  # a path, not a shipped name that moves on
     for body in ("eros", "67p", "churyumov"):
         assert body not in str(cfg.data).lower()
+
+
+def test_pair_bank_stores_where_the_peaks_land_and_trains_the_pair_term(tiny, teacher, tmp_path):
+    """A pair bank (distill-bank --pairs) holds, for sample n of the HAFE pair stream, image 1 and 2 of the
+    crop, the teacher's cell targets on image 1 and the flow at each cell's peak; a run with
+    loss.config.pair_weight runs the student on both images in one batch and logs the pair term."""
+    from astrofeat.data.torch_datasets import PairTrainingSet
+    from astrofeat.losses.distill import teacher_cell_targets
+    from astrofeat.models.registry import load
+    from astrofeat.train.teacher_bank import TeacherBankSet, build_bank
+
+    cfg = config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS)
+    bank = tmp_path / "pairs"
+    doc = build_bank(cfg, bank, 3, batch=2, progress=False, pairs=True)
+    assert doc["done"] == 3 and doc["pairs"] is True
+    data = PairTrainingSet([str(tiny)], "train", cfg.data.augment, cfg.data.crop, cfg.train.seed,
+                           cfg.data.homography_pairs, cfg.data.hard_light_repeat)
+    net = load(teacher).eval()
+    banked = TeacherBankSet(bank, cfg.data.augment, cfg.train.seed)
+    for n in range(3):
+        s = data[n]
+        with torch.no_grad():
+            want = teacher_cell_targets(net(s["image1"][None]), 8)
+        np.testing.assert_allclose(banked.arrays["image2"][n, 0], s["image2"][0].numpy(), atol=1e-3)
+        np.testing.assert_array_equal(banked.arrays["cell_index"][n], want["cell_index"][0].numpy())
+        idx = want["cell_index"][0, 0].numpy()
+        flow = banked.arrays["cell_flow"][n]
+        for r, c in ((0, 0), (3, 5), (7, 7)):  # the flow of the peak's pixel, NaN kept
+            y, x = 8 * r + idx[r, c] // 8, 8 * c + idx[r, c] % 8
+            np.testing.assert_array_equal(flow[:, r, c], s["aflow"][y, x].numpy())
+    item = banked[4]
+    assert item["student2"].shape == (1, 64, 64) and item["cell_flow"].shape == (2, 8, 8)
+    with pytest.raises(ValueError, match="bank.json.*other settings"):
+        build_bank(cfg, bank, 3, progress=False)  # a single-image build into a pair bank
+
+    run_cfg = config(tiny, "lafe", "distill", steps=2, teacher=teacher, **CELL_LOSS,
+                     **{"distill.bank": str(bank), "train.val_every": 100, "loss.config.pair_weight": 1.0})
+    trainer = Trainer(run_cfg, tmp_path / "run")
+    sizes = []
+    trainer.model.register_forward_hook(lambda m, inp, out: sizes.append(tuple(inp[0].shape)))
+    terms = trainer.train_step(next(iter(trainer._loader())))
+    assert sizes == [(2 * run_cfg.train.batch, 1, 64, 64)] and math.isfinite(terms["pair_descriptor"])
+    single = tmp_path / "single"
+    build_bank(cfg, single, 2, progress=False)
+    with pytest.raises(ValueError, match="pair_weight.*--pairs"):
+        Trainer(config(tiny, "lafe", "distill", steps=2, teacher=teacher, **CELL_LOSS,
+                       **{"distill.bank": str(single), "loss.config.pair_weight": 1.0}), tmp_path / "run2")
+
+
+def test_pair_term_is_the_descriptor_term_when_image_2_is_image_1():
+    """With image 2 = image 1 (the same student outputs) and the flow at the peaks themselves, the pair term
+    equals the main descriptor term; peaks without a correspondence (NaN, outside) leave the contrast."""
+    from astrofeat.losses.distill import DistillLoss, DistillLossConfig, peak_grid
+
+    torch.manual_seed(0)
+    cfg = DistillLossConfig(detection_target="cell", descriptor_target="peak", descriptor_sampling="bilinear",
+                            descriptor_cells="held", descriptor_loss="infonce", pair_weight=1.0)
+    b, h, w = 2, 4, 5
+    des = torch.nn.functional.normalize(torch.randn(b, 16, h, w), dim=1)
+    det = torch.rand(b, 1, 8 * h, 8 * w)
+    teacher = {"cell_max": torch.rand(b, 1, h, w) * 0.5 + 0.5, "cell_index": torch.randint(0, 64, (b, 1, h, w)),
+               "cell_des": torch.nn.functional.normalize(torch.randn(b, 16, h, w), dim=1)}
+    grid = peak_grid(teacher["cell_index"], 8)  # [-1, 1] -> pixels
+    flow = torch.stack([(grid[..., 0] + 1) * 8 * w / 2 - 0.5, (grid[..., 1] + 1) * 8 * h / 2 - 0.5], dim=1)
+    loss = DistillLoss(cfg)
+    _, terms = loss({"des": des, "det": det}, teacher, pair={"des": des, "det": det, "flow": flow})
+    assert terms["pair_descriptor"] == pytest.approx(terms["descriptor"], rel=1e-5)
+    flow[0, :, 0, :] = float("nan")
+    flow[1, 0, 1, 1] = 8 * w + 3.0  # outside image 2
+    _, fewer = loss({"des": des, "det": det}, teacher, pair={"des": des, "det": det, "flow": flow})
+    assert fewer["pair_descriptor"] != pytest.approx(terms["descriptor"], rel=1e-3)
+    with pytest.raises(ValueError, match="pair_weight"):
+        DistillLossConfig(pair_weight=1.0)

@@ -19,6 +19,9 @@ student's descriptors — whether the student loses in *which* cells it picks or
 
     python tools/val_score.py configs/lafe_ft_nce.yaml --swap lafe checkpoints/hafe_disk_ft_s200 --cells
 
+``--far R`` scores only the validation pairs whose camera distance changes by more than ``R`` (all of them, not
+``data.val_max``'s subset): where the student fails the held-out far pairs, on pairs no test uses.
+
 ``--pool K`` also scores each named model with its descriptor map averaged over K x K cells and read back
 bilinearly at the keypoints, as a stride-K head would be read: what a coarser descriptor map costs a model
 whose own map is finer (a stride-1 teacher against a stride-8 student):
@@ -129,12 +132,20 @@ def main() -> None:
                     help="with --swap: cell choice of one model and position in the cell of the other")
     ap.add_argument("--pool", type=int, action="append", default=[], metavar="K",
                     help="also score each named model with its descriptor map averaged over K x K cells")
+    ap.add_argument("--far", type=float, default=None, metavar="R",
+                    help="only the validation pairs whose camera distance changes by more than R (rel_distance > R; "
+                         "scale-change pairs), of all of them (data.val_max is ignored)")
     ap.add_argument("--override", action="append", default=[], help="config override, e.g. data.val_max=8")
     args = ap.parse_args()
 
     cfg = load_train_config(args.config, args.override)
     d = cfg.data
-    pairs = PairValidationSet(d.val_datasets or d.datasets, "val", d.augment, d.val_crop or d.crop, d.val_max)
+    pairs = PairValidationSet(d.val_datasets or d.datasets, "val", d.augment, d.val_crop or d.crop,
+                              0 if args.far is not None else d.val_max)
+    if args.far is not None:
+        pairs.pairs = [(i, p) for i, p in pairs.pairs if p.rel_distance > args.far]
+        if not pairs.pairs:
+            ap.error(f"no validation pair has rel_distance > {args.far}")
     runs = [(spec, load(spec)) for spec in args.models]
     if args.pool:  # each model runs once per batch for its pooled variants too
         runs = [(spec, Memo(model)) for spec, model in runs]

@@ -96,6 +96,19 @@ terms read it at the peaks moved by the same amount (the view dict's ``offset``,
 the same surface point falls at different phases of the student's 8-pixel grid; a fixed smoothing of the stride-8
 map (LAFE ``desc_blur``) gained on every held-out subset, which says the map changes with that phase.
 
+Pair views (``pair_weight > 0``, with a pair bank; not in the paper; session 20): the scale views above ask for
+invariance to a synthetic resize only, and the students did not inherit the teacher's scale invariance on the
+held-out far pairs. A pair bank (train/teacher_bank.py) stores crops of the training *pairs* — rendered views of
+the same body under another pose, distance and Sun, and ``H_rnd`` pairs — with the teacher run on image 1 and
+``cell_flow``, where each of its cell peaks ``p*_c`` lands in image 2. The student also runs on image 2 and is
+asked, there, for the teacher's descriptor of image 1:
+
+    L_pair = InfoNCE( δ_2(flow(p*_c)), δ_t(c) )      over held cells whose peak has a correspondence in image 2
+
+(the contrast of ``descriptor_loss="infonce"``, negatives the same image's other held cells), weighted like the
+descriptor term, times ``pair_weight``. With the main term (``δ_1(p*_c) ≈ δ_t(c)``) it asks what matching compares:
+the student's descriptors of the same surface point in two real views.
+
 ``w1`` and ``w2`` are ``nn.Parameter`` scalars (initialised to 0, as the paper's multitask
 weights); pass this module's parameters to the optimiser together with the student's. The teacher
 outputs are detached. The student's dense descriptors must be unit vectors (the model's ``des``);
@@ -164,6 +177,9 @@ class DistillLossConfig:
     # (0 = at the peak; module docstring, "Jitter"): a keypoint found again in another view is not at exactly
     # the same pixel, so the map should not change within that distance
     descriptor_jitter: float = 0.0
+    # weight of the pair-view term (module docstring, "Pair views"; 0 = off): the student on image 2 of a pair
+    # bank's entry, read where the teacher's peaks of image 1 land, against the teacher's descriptors there
+    pair_weight: float = 0.0
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple[str, ...]) -> None:
@@ -201,6 +217,12 @@ class DistillLossConfig:
         if self.descriptor_loss == "infonce" and self.descriptor_cells != "held":
             raise ValueError("loss.config.descriptor_loss='infonce' needs descriptor_cells='held' (the "
                              "contrast is between keypoint cells)")
+        if self.pair_weight < 0:
+            raise ValueError(f"loss.config.pair_weight must be >= 0, got {self.pair_weight}")
+        if self.pair_weight and (self.detection_target, self.descriptor_sampling, self.descriptor_loss) != (
+                "cell", "bilinear", "infonce"):
+            raise ValueError("loss.config.pair_weight needs detection_target='cell', descriptor_sampling='bilinear' "
+                             "and descriptor_loss='infonce' (its term reads the teacher's cell peaks)")
         if not self.temperature > 0:
             raise ValueError(f"loss.config.temperature must be > 0, got {self.temperature}")
         if not (self.scale_views == 0.0 or 0.0 < self.scale_views <= 1.0) or self.scale_weight < 0:
@@ -283,6 +305,17 @@ def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int, jitter: float = 0.0
     return F.normalize(out, dim=1)
 
 
+def flow_grid(flow: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+    """``grid_sample`` coordinates ``(B, h, w, 2)`` of positions ``flow (B, 2, h, w)`` (pixels ``x, y`` of an
+    image of ``size = (H, W)``, NaN = none; align_corners=False) and ``(B, 1, h, w)`` whether each is inside it."""
+    hgt, wid = size
+    x, y = flow[:, 0], flow[:, 1]
+    valid = torch.isfinite(x) & torch.isfinite(y) & (x >= -0.5) & (x <= wid - 0.5) & (y >= -0.5) & (y <= hgt - 0.5)
+    gx = torch.where(valid, (x + 0.5) / wid * 2.0 - 1.0, torch.zeros_like(x))
+    gy = torch.where(valid, (y + 0.5) / hgt * 2.0 - 1.0, torch.zeros_like(y))
+    return torch.stack([gx, gy], dim=-1).float(), valid[:, None]
+
+
 def infonce_per_image(des_s: Tensor, des_t: Tensor, held: Tensor, temperature: float) -> Tensor:
     """Mean over the held cells of ``-log softmax_k(<s_c, t_k> / T)[c]``, ``k`` over the same image's held
     cells: each student descriptor must be nearer its own teacher descriptor than any other keypoint's
@@ -362,7 +395,8 @@ class DistillLoss(nn.Module):
         self.w2 = nn.Parameter(torch.tensor(float(self.config.w2_init)))
 
     def forward(self, student: Mapping[str, Tensor], teacher: Mapping[str, Tensor], step: int | None = None,
-                view: Mapping[str, Tensor] | None = None) -> tuple[Tensor, dict[str, float]]:
+                view: Mapping[str, Tensor] | None = None, pair: Mapping[str, Tensor] | None = None
+                ) -> tuple[Tensor, dict[str, float]]:
         """Total loss (scalar tensor) and its terms (floats, for logging).
 
         Args:
@@ -372,6 +406,8 @@ class DistillLoss(nn.Module):
                 :func:`teacher_cell_targets` (``cell_max``, ``cell_index``, ``cell_des``: a teacher bank).
             step: training step; eq. 13 has no schedule, it is accepted for the trainer's common call.
             view: with ``scale_views``, the student's outputs ``des``, ``det`` on its image resized (any size).
+            pair: with ``pair_weight``, the student's outputs ``des``, ``det`` on image 2 of a pair bank's entry and
+                its ``flow (B, 2, h, w)``: where each cell's teacher peak lands in image 2 (pixels, NaN = none).
 
         Terms: ``total``, ``descriptor`` (mean squared L2 distance per cell, in [0, 4]),
         ``detection`` (mean BCE per pixel), ``w1``, ``w2``.
@@ -396,6 +432,15 @@ class DistillLoss(nn.Module):
                     view_total = view_total + 2.0 * torch.exp(-w2) * view_det
                 total = total + self.config.scale_weight * view_total
                 extra = {"view_descriptor": float(view_des.detach()), "view_detection": float(view_det.detach())}
+            if self.config.pair_weight and pair is not None:
+                _, target_des, _, _, held, _ = targets
+                des_2, det_2 = unpack_output(pair, "pair", ("des", "det"))
+                grid, valid = flow_grid(pair["flow"].to(des_2.device), tuple(det_2.shape[2:]))
+                sampled = F.normalize(F.grid_sample(loss_dtype(des_2), grid, mode="bilinear", padding_mode="border",
+                                                    align_corners=False), dim=1)
+                pair_des = infonce_per_image(sampled, target_des, held & valid, self.config.temperature)
+                total = total + self.config.pair_weight * torch.exp(-w1) * pair_des
+                extra["pair_descriptor"] = float(pair_des.detach())
 
         terms = {
             "total": float(total.detach()),

@@ -66,6 +66,9 @@ def distill_bank_cmd(
     size: int = typer.Option(..., "--size", help="training samples to store (crops of the training stream); more than a bank holds grows it, fewer than it has built cuts it"),
     batch: int = typer.Option(8, "--batch", help="teacher batch size"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
+    pairs: bool = typer.Option(False, "--pairs/--single", help="a pair bank: crops of the training pairs, the "
+                               "teacher on image 1, image 2 and where each peak lands in it also stored "
+                               "(for loss.config.pair_weight)"),
 ) -> None:
     """Run a distillation config's teacher once on the first SIZE crops of its training stream and store
     its cell targets (train/teacher_bank.py); `distill.bank=OUT` then trains LAFE from them without
@@ -77,7 +80,7 @@ def distill_bank_cmd(
     cfg = load_train_config(config, list(overrides or []))
     try:
         with output_lock(out, "distill-bank"):
-            doc = build_bank(cfg, out, size, batch=batch, progress=progress)
+            doc = build_bank(cfg, out, size, batch=batch, progress=progress, pairs=pairs)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
     state = "complete" if doc["done"] >= doc["size"] else "stopped; run again to finish"

@@ -180,6 +180,11 @@ class Trainer:
             self.train_set = self._bank(roots)
         else:
             self.train_set = SingleImageSet(roots, "train", d.augment, d.crop, t.seed, train=True)
+        pair_weight = float(getattr(self.loss.config, "pair_weight", 0.0) or 0.0)
+        if pair_weight and not (self.cfg.distill.bank and self.train_set.manifest.get("pairs")):
+            raise ValueError(f"loss.config.pair_weight={pair_weight} reads image 2 of a pair bank: set distill.bank "
+                             f"to one built with `astrofeat distill-bank --pairs` (got "
+                             f"{self.cfg.distill.bank or 'no bank'})")
         self.val_pairs = self.val_images = None
         if self.is_main:
             try:
@@ -326,9 +331,19 @@ class Trainer:
         else:
             with torch.no_grad(), self._autocast():
                 t_out = self.teacher(self._prepare(batch["teacher"]))
-        with self._autocast():
-            s_out = self.net(self._prepare(batch["student"]))
-        return call_loss(self.loss, s_out, t_out, step=t, view=self._scale_view(batch["student"]))
+        pair = None
+        if "student2" in batch and float(getattr(self.loss.config, "pair_weight", 0.0) or 0.0):
+            # a pair bank: image 2 runs in the same batch (both are ordinary images for the norm statistics)
+            b = batch["student"].shape[0]
+            with self._autocast():
+                both = self.net(self._prepare(torch.cat([batch["student"], batch["student2"]])))
+            s_out = {k: v[:b] for k, v in both.items()}
+            pair = {k: v[b:] for k, v in both.items()}
+            pair["flow"] = batch["cell_flow"].to(self.device, non_blocking=True)
+        else:
+            with self._autocast():
+                s_out = self.net(self._prepare(batch["student"]))
+        return call_loss(self.loss, s_out, t_out, step=t, view=self._scale_view(batch["student"]), pair=pair)
 
     def _scale_view(self, image: torch.Tensor) -> dict | None:
         """The student's outputs on its images resized by s ~ U[scale_views, 1] (one s per step, from the

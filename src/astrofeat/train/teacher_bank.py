@@ -15,7 +15,14 @@ bank trades crop variety for about 6x cheaper steps.
 Files in ``BANK``: ``bank.json`` (teacher path and weights SHA-256, size, crop, cell, descriptor size,
 data sets, seed, augmentation, entries done) and one ``.npy`` per array (memory-mapped):
 ``image (N, 1, c, c) float16``, ``cell_max (N, 1, c/8, c/8) float32``, ``cell_index`` (same, uint8),
-``cell_des (N, D, c/8, c/8) float16``. Building is resumable (entries are flushed, then counted in
+``cell_des (N, D, c/8, c/8) float16``.
+
+A *pair bank* (``astrofeat distill-bank --pairs``; ``"pairs": true`` in ``bank.json``) draws its entries from
+the HAFE pair stream instead (:class:`~astrofeat.data.torch_datasets.PairTrainingSet`: rendered pairs and
+``H_rnd`` pairs, sec. III-C), runs the teacher on image 1 and also stores ``image2 (N, 1, c, c) float16`` and
+``cell_flow (N, 2, c/8, c/8) float32``: where each cell's teacher peak lands in image 2 (crop-2 pixels ``x, y``;
+NaN where it has no correspondence). Training then also asks the student, on image 2, for the teacher's
+descriptors of image 1 (``loss.config.pair_weight``, losses/distill.py "Pair views"). Building is resumable (entries are flushed, then counted in
 ``bank.json``) and stops cleanly on SIGINT / SIGTERM. Loading reads arrays, never pickles.
 """
 from __future__ import annotations
@@ -33,16 +40,33 @@ BANK_VERSION = 1
 CELL = 8  # LAFE's stride: the student's cells
 
 
-def _arrays(size: int, crop: int, dim: int) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
+def _arrays(size: int, crop: int, dim: int, pairs: bool = False) -> dict[str, tuple[np.dtype, tuple[int, ...]]]:
     h = crop // CELL
-    return {"image": (np.float16, (size, 1, crop, crop)), "cell_max": (np.float32, (size, 1, h, h)),
-            "cell_index": (np.uint8, (size, 1, h, h)), "cell_des": (np.float16, (size, dim, h, h))}
+    arrays = {"image": (np.float16, (size, 1, crop, crop)), "cell_max": (np.float32, (size, 1, h, h)),
+              "cell_index": (np.uint8, (size, 1, h, h)), "cell_des": (np.float16, (size, dim, h, h))}
+    if pairs:
+        arrays.update({"image2": (np.float16, (size, 1, crop, crop)), "cell_flow": (np.float32, (size, 2, h, h))})
+    return arrays
 
 
-def _manifest(cfg, roots: list[str], teacher_sha256: str, size: int, dim: int) -> dict:
-    return {"version": BANK_VERSION, "teacher": cfg.distill.teacher, "teacher_sha256": teacher_sha256,
-            "size": int(size), "crop": int(cfg.data.crop), "cell": CELL, "descriptor_dim": int(dim),
-            "datasets": [str(r) for r in roots], "seed": int(cfg.train.seed), "augment": asdict(cfg.data.augment)}
+def _manifest(cfg, roots: list[str], teacher_sha256: str, size: int, dim: int, pairs: bool = False) -> dict:
+    doc = {"version": BANK_VERSION, "teacher": cfg.distill.teacher, "teacher_sha256": teacher_sha256,
+           "size": int(size), "crop": int(cfg.data.crop), "cell": CELL, "descriptor_dim": int(dim),
+           "datasets": [str(r) for r in roots], "seed": int(cfg.train.seed), "augment": asdict(cfg.data.augment)}
+    if pairs:  # absent for single-image banks, so banks built before pair banks existed still match
+        doc.update({"pairs": True, "homography_pairs": bool(cfg.data.homography_pairs),
+                    "hard_light_repeat": int(cfg.data.hard_light_repeat)})
+    return doc
+
+
+def flow_at_peaks(aflow: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``aflow (B, c, c, 2)`` (crop-2 pixels, NaN = none) at each cell's peak ``index (B, 1, c/8, c/8)``:
+    ``(B, 2, c/8, c/8)`` float32, the peak's position ``x, y`` in image 2."""
+    b, h, w = index.shape[0], index.shape[2], index.shape[3]
+    rows = torch.arange(h).view(1, h, 1) * CELL + torch.div(index[:, 0], CELL, rounding_mode="floor")
+    cols = torch.arange(w).view(1, 1, w) * CELL + index[:, 0] % CELL
+    batch = torch.arange(b).view(b, 1, 1)
+    return aflow[batch, rows, cols].permute(0, 3, 1, 2).float().contiguous()
 
 
 def read_manifest(root: str | Path) -> dict:
@@ -88,13 +112,13 @@ def _finish_growth(out: Path, shapes: dict) -> None:
             os.replace(out / f"{k}.npy.grow", out / f"{k}.npy")
 
 
-def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool = True) -> dict:
-    """Run ``cfg``'s teacher on samples ``0 .. size-1`` of its training stream and store their cell
-    targets in ``out``; resumes a partial bank of the same settings, grows a smaller one (its
+def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool = True, pairs: bool = False) -> dict:
+    """Run ``cfg``'s teacher on samples ``0 .. size-1`` of its training stream (``pairs``: image 1 of its
+    pair stream, module docstring) and store their cell targets in ``out``; resumes a partial bank of the same settings, grows a smaller one (its
     entries are kept: sample ``n`` is the same crop whatever the size) and cuts a larger one whose
     first ``size`` entries are built (a stopped long build then serves as a smaller bank at once).
     Returns the manifest."""
-    from astrofeat.data.torch_datasets import SingleImageSet
+    from astrofeat.data.torch_datasets import PairTrainingSet, SingleImageSet
     from astrofeat.losses.distill import teacher_cell_targets
     from astrofeat.models.registry import load, weights_fingerprint
     from astrofeat.stop import StopFlag
@@ -116,8 +140,8 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
         p.requires_grad_(False)
     dim = int(teacher.descriptor_dim)
     roots = list(cfg.data.datasets)
-    doc = _manifest(cfg, roots, weights_fingerprint(teacher), size, dim)
-    shapes = _arrays(size, cfg.data.crop, dim)
+    doc = _manifest(cfg, roots, weights_fingerprint(teacher), size, dim, pairs)
+    shapes = _arrays(size, cfg.data.crop, dim, pairs)
     if (out / "bank.json").is_file():
         old = read_manifest(out)
         done = int(old.get("done", 0))
@@ -145,7 +169,11 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
         arrays = {k: np.lib.format.open_memmap(out / f"{k}.npy", mode="w+", dtype=dt, shape=shape)
                   for k, (dt, shape) in shapes.items()}
         _write_manifest(out, {**doc, "done": 0})
-    data = SingleImageSet(roots, "train", cfg.data.augment, cfg.data.crop, cfg.train.seed, train=True)
+    if pairs:
+        data = PairTrainingSet(roots, "train", cfg.data.augment, cfg.data.crop, cfg.train.seed,
+                               cfg.data.homography_pairs, cfg.data.hard_light_repeat)
+    else:
+        data = SingleImageSet(roots, "train", cfg.data.augment, cfg.data.crop, cfg.train.seed, train=True)
     if cfg.runtime.threads:
         torch.set_num_threads(int(cfg.runtime.threads))
     bar = None
@@ -156,8 +184,13 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
     with StopFlag() as stop, torch.no_grad():
         while done < size and not stop:
             end = min(done + batch, size)
-            x = torch.stack([data[n]["teacher"] for n in range(done, end)])
+            samples = [data[n] for n in range(done, end)]
+            x = torch.stack([smp["image1" if pairs else "teacher"] for smp in samples])
             targets = teacher_cell_targets(teacher(x), CELL)
+            if pairs:
+                arrays["image2"][done:end] = torch.stack([smp["image2"] for smp in samples]).numpy().astype(np.float16)
+                aflow = torch.stack([smp["aflow"] for smp in samples])
+                arrays["cell_flow"][done:end] = flow_at_peaks(aflow, targets["cell_index"]).numpy()
             arrays["image"][done:end] = x.numpy().astype(np.float16)
             arrays["cell_max"][done:end] = targets["cell_max"].numpy()
             arrays["cell_index"][done:end] = targets["cell_index"].numpy().astype(np.uint8)
@@ -183,7 +216,8 @@ def open_bank(root: str | Path) -> tuple[dict, dict[str, np.ndarray]]:
         raise ValueError(f"{root / 'bank.json'}: {done} of {size} entries built; run "
                          f"`astrofeat distill-bank` again with the same settings to finish it")
     arrays = {}
-    for k, (dt, shape) in _arrays(size, int(manifest["crop"]), int(manifest["descriptor_dim"])).items():
+    shapes = _arrays(size, int(manifest["crop"]), int(manifest["descriptor_dim"]), bool(manifest.get("pairs")))
+    for k, (dt, shape) in shapes.items():
         path = root / f"{k}.npy"
         try:
             a = np.load(path, mmap_mode="r", allow_pickle=False)
@@ -207,7 +241,8 @@ class TeacherBankSet(Dataset):
     """Training samples from a complete teacher bank: ``set[m]`` for any sample number ``m >= 0`` returns
     ``dict(teacher (1, c, c), student (1, c, c) float32, cell_max (1, h, w) float32, cell_index (1, h, w)
     int64, cell_des (D, h, w) float32, index)``; entry ``m mod N`` in a fresh order each pass, the
-    student's gain and noise drawn from ``(seed, m)``."""
+    student's gain and noise drawn from ``(seed, m)``. A pair bank adds ``student2 (1, c, c)`` (image 2 with
+    its own gain and noise) and ``cell_flow (2, h, w)``."""
 
     def __init__(self, root: str | Path, augment, seed: int = 0):
         from astrofeat.data.torch_datasets import _Stream
@@ -227,8 +262,14 @@ class TeacherBankSet(Dataset):
         k = self._stream(int(m))
         image = np.asarray(self.arrays["image"][k, 0], np.float32)
         student = student_view(image, np.random.default_rng((self.seed, 2, int(m))), self.cfg)
-        return {"teacher": torch.from_numpy(image)[None], "student": torch.from_numpy(student)[None],
+        item = {"teacher": torch.from_numpy(image)[None], "student": torch.from_numpy(student)[None],
                 "cell_max": torch.from_numpy(np.array(self.arrays["cell_max"][k])),
                 "cell_index": torch.from_numpy(self.arrays["cell_index"][k].astype(np.int64)),
                 "cell_des": torch.from_numpy(self.arrays["cell_des"][k].astype(np.float32)),
                 "index": torch.tensor(int(m))}
+        if "image2" in self.arrays:
+            image2 = np.asarray(self.arrays["image2"][k, 0], np.float32)
+            student2 = student_view(image2, np.random.default_rng((self.seed, 3, int(m))), self.cfg)
+            item.update({"student2": torch.from_numpy(student2)[None],
+                         "cell_flow": torch.from_numpy(np.array(self.arrays["cell_flow"][k]))})
+        return item
