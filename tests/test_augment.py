@@ -93,6 +93,30 @@ def _known_pair(seed: int, size=(150, 200)):
     return img, warp_image(img, H, shape2), homography_flow(H, (h, w), shape2), H
 
 
+def test_pair_scale_range_leaves_a_scale_change_and_is_off_by_default():
+    """scale_range = 1 is the paper's pipeline, draw for draw; scale_range = 2 leaves the pair a relative scale
+    spread over [1/2, 2] (times step 2's [k^-1/2, k^1/2]), and the flow still maps crop 1 onto crop 2."""
+    cfg = AugmentConfig(min_edge=96, max_edge=192, noise=0.0, gain=1.0)
+    scales = []
+    for seed in range(12):
+        img1, img2, flow, H = _known_pair(seed)
+        paper = PairAugmenter(cfg, 64)(img1, img2, flow, np.random.default_rng(seed))
+        same = PairAugmenter(cfg, 64, 1.0)(img1, img2, flow, np.random.default_rng(seed))
+        np.testing.assert_array_equal(paper.aflow, same.aflow)
+        out = PairAugmenter(cfg, 64, 2.0)(img1, img2, flow, np.random.default_rng(seed))
+        composed = out.A2 @ H @ np.linalg.inv(out.A1)
+        ok = np.isfinite(out.aflow).all(-1)
+        if ok.mean() < 0.05:
+            continue
+        assert np.abs(out.aflow[ok] - apply_homography(composed, pixel_grid(64, 64))[ok]).max() < 2e-3
+        scales.append(relative_scale(np.where(ok[..., None], out.aflow, np.nan)))
+    k = cfg.pyramid_k ** 0.5
+    assert len(scales) >= 8 and all(1 / (2 * k) - 0.01 <= r <= 2 * k + 0.01 for r in scales)
+    assert min(scales) < 0.8 and max(scales) > 1.25
+    with pytest.raises(ValueError, match="scale_range"):
+        PairAugmenter(cfg, 64, 0.5)
+
+
 def test_pair_pipeline_flow_equals_composed_mapping():
     """aflow(p) == A2 H A1^-1 p through scaling, relative scaling, both crops and the flip."""
     cfg = AugmentConfig(min_edge=96, max_edge=192, noise=0.0, gain=1.0)

@@ -963,6 +963,12 @@ def test_pair_bank_stores_where_the_peaks_land_and_trains_the_pair_term(tiny, te
     assert item["student2"].shape == (1, 64, 64) and item["cell_flow"].shape == (2, 8, 8)
     with pytest.raises(ValueError, match="bank.json.*other settings"):
         build_bank(cfg, bank, 3, progress=False)  # a single-image build into a pair bank
+    with pytest.raises(ValueError, match="bank.json.*other settings"):
+        build_bank(cfg, bank, 3, progress=False, pairs=True, pair_scale=2.0)  # another scale range
+    with pytest.raises(ValueError, match="pair-scale"):
+        build_bank(cfg, tmp_path / "nope", 3, progress=False, pair_scale=2.0)
+    scaled = build_bank(cfg, tmp_path / "scaled", 2, progress=False, pairs=True, pair_scale=2.0)
+    assert scaled["pair_scale"] == 2.0 and "pair_scale" not in doc
 
     run_cfg = config(tiny, "lafe", "distill", steps=2, teacher=teacher, **CELL_LOSS,
                      **{"distill.bank": str(bank), "train.val_every": 100, "loss.config.pair_weight": 1.0})
@@ -981,7 +987,7 @@ def test_pair_bank_stores_where_the_peaks_land_and_trains_the_pair_term(tiny, te
 def test_pair_term_is_the_descriptor_term_when_image_2_is_image_1():
     """With image 2 = image 1 (the same student outputs) and the flow at the peaks themselves, the pair term
     equals the main descriptor term; peaks without a correspondence (NaN, outside) leave the contrast."""
-    from astrofeat.losses.distill import DistillLoss, DistillLossConfig, peak_grid
+    from astrofeat.losses.distill import DistillLoss, DistillLossConfig, infonce_per_image, peak_grid, sample_at_peaks
 
     torch.manual_seed(0)
     cfg = DistillLossConfig(detection_target="cell", descriptor_target="peak", descriptor_sampling="bilinear",
@@ -996,9 +1002,15 @@ def test_pair_term_is_the_descriptor_term_when_image_2_is_image_1():
     loss = DistillLoss(cfg)
     _, terms = loss({"des": des, "det": det}, teacher, pair={"des": des, "det": det, "flow": flow})
     assert terms["pair_descriptor"] == pytest.approx(terms["descriptor"], rel=1e-5)
-    flow[0, :, 0, :] = float("nan")
-    flow[1, 0, 1, 1] = 8 * w + 3.0  # outside image 2
-    _, fewer = loss({"des": des, "det": det}, teacher, pair={"des": des, "det": det, "flow": flow})
-    assert fewer["pair_descriptor"] != pytest.approx(terms["descriptor"], rel=1e-3)
+    held = teacher["cell_max"] >= 0.5
+    for r, c, value in ((0, 0, float("nan")), (1, 1, 8 * w + 3.0)):  # no correspondence; outside image 2
+        moved = flow.clone()
+        moved[0, 0, r, c] = value
+        _, fewer = loss({"des": des, "det": det}, teacher, pair={"des": des, "det": det, "flow": moved})
+        keep = held.clone()
+        keep[0, 0, r, c] = False
+        want = infonce_per_image(sample_at_peaks(des, teacher["cell_index"], 8), teacher["cell_des"], keep, 0.1)
+        assert fewer["pair_descriptor"] == pytest.approx(float(want), rel=1e-5)
+        assert fewer["pair_descriptor"] != pytest.approx(terms["descriptor"], rel=1e-4)
     with pytest.raises(ValueError, match="pair_weight"):
         DistillLossConfig(pair_weight=1.0)

@@ -134,7 +134,8 @@ def main() -> None:
                     help="also score each named model with its descriptor map averaged over K x K cells")
     ap.add_argument("--far", type=float, default=None, metavar="R",
                     help="only the validation pairs whose camera distance changes by more than R (rel_distance > R; "
-                         "scale-change pairs), of all of them (data.val_max is ignored)")
+                         "scale-change pairs; pairs of unknown distance, e.g. real ones, are left out), of all of them "
+                         "(data.val_max is ignored)")
     ap.add_argument("--override", action="append", default=[], help="config override, e.g. data.val_max=8")
     args = ap.parse_args()
 

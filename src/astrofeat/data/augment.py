@@ -264,11 +264,16 @@ def _check_pair(image1: np.ndarray, image2: np.ndarray, flow: np.ndarray) -> Non
 class PairAugmenter:
     """The seven-step paired pipeline of sec. III-C; ``crop`` is the square training crop size."""
 
-    def __init__(self, cfg: AugmentConfig, crop: int):
+    def __init__(self, cfg: AugmentConfig, crop: int, scale_range: float = 1.0):
         self.cfg = cfg.check()
         if crop < 8:
             raise ValueError(f"augment: crop must be >= 8 px, got {crop}")
+        if not (math.isfinite(scale_range) and scale_range >= 1.0):
+            raise ValueError(f"augment: scale_range must be >= 1, got {scale_range}")
         self.crop = int(crop)
+        # not in the paper: step 2 then also scales image 2 by a factor log-uniform in [1/scale_range, scale_range]
+        # (1 = the paper's pipeline, which brings the pair to the same scale up to pyramid_k)
+        self.scale_range = float(scale_range)
 
     def geometry(self, shape1: tuple[int, int], shape2: tuple[int, int], flow: np.ndarray,
                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, tuple, tuple, bool]:
@@ -289,6 +294,8 @@ class PairAugmenter:
         where[src[inside, 1].astype(np.intp), src[inside, 0].astype(np.intp)] = True
         log_k = math.log(cfg.pyramid_k) / 2                                    # step 2
         k_rnd = math.exp(rng.uniform(-log_k, log_k)) if log_k > 0 else 1.0
+        if self.scale_range > 1.0:  # drawn only then, so the paper's pipeline keeps its random stream
+            k_rnd *= math.exp(rng.uniform(-math.log(self.scale_range), math.log(self.scale_range)))
         rel = relative_scale(flow, where) if inside.any() else relative_scale(flow)
         size2 = _scaled_size(w2, h2, k_rnd * (size1[0] / w1) / rel)
         S2 = scale_matrix((w2, h2), size2)

@@ -99,17 +99,20 @@ class PairTrainingSet(Dataset):
         hard_light_repeat: each pair whose light change is sec. V-B's 'hard' (:meth:`PairRecord.hard_light`)
             stands this many times in an epoch (1 = every pair once), to give light robustness more
             of the steps.
+        scale_range: image 2 also scaled by a factor log-uniform in [1/scale_range, scale_range] after sec.
+            III-C's step 2 brought the pair to one scale (:class:`~astrofeat.data.augment.PairAugmenter`; 1 = the
+            paper's pipeline): pairs with a scale change, for a pair bank.
     """
 
     def __init__(self, datasets, split: str = "train", augment: AugmentConfig | None = None, crop: int = 224,
-                 seed: int = 0, homography_pairs: bool = True, hard_light_repeat: int = 1):
+                 seed: int = 0, homography_pairs: bool = True, hard_light_repeat: int = 1, scale_range: float = 1.0):
         _check_split(split)
         if int(hard_light_repeat) != hard_light_repeat or hard_light_repeat < 1:
             raise ValueError(f"hard_light_repeat must be an integer >= 1, got {hard_light_repeat!r}")
         hard_light_repeat = int(hard_light_repeat)
         self.datasets = open_datasets(datasets)
         self.cfg = (augment or AugmentConfig()).check()
-        self.augmenter = PairAugmenter(self.cfg, crop)
+        self.augmenter = PairAugmenter(self.cfg, crop, scale_range)
         self.crop, self.seed, self.split = int(crop), int(seed), split
         self.sources: list[_Source] = []
         for d, ds in enumerate(self.datasets):

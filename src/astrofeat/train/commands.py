@@ -69,6 +69,9 @@ def distill_bank_cmd(
     pairs: bool = typer.Option(False, "--pairs/--single", help="a pair bank: crops of the training pairs, the "
                                "teacher on image 1, image 2 and where each peak lands in it also stored "
                                "(for loss.config.pair_weight)"),
+    pair_scale: float = typer.Option(1.0, "--pair-scale", help="with --pairs: image 2 also scaled by a factor "
+                                     "log-uniform in [1/S, S] (1 = the paper's pipeline, which brings each pair to "
+                                     "one scale)"),
 ) -> None:
     """Run a distillation config's teacher once on the first SIZE crops of its training stream and store
     its cell targets (train/teacher_bank.py); `distill.bank=OUT` then trains LAFE from them without
@@ -80,7 +83,7 @@ def distill_bank_cmd(
     cfg = load_train_config(config, list(overrides or []))
     try:
         with output_lock(out, "distill-bank"):
-            doc = build_bank(cfg, out, size, batch=batch, progress=progress, pairs=pairs)
+            doc = build_bank(cfg, out, size, batch=batch, progress=progress, pairs=pairs, pair_scale=pair_scale)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
     state = "complete" if doc["done"] >= doc["size"] else "stopped; run again to finish"

@@ -28,6 +28,7 @@ descriptors of image 1 (``loss.config.pair_weight``, losses/distill.py "Pair vie
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import asdict
 from pathlib import Path
@@ -49,13 +50,16 @@ def _arrays(size: int, crop: int, dim: int, pairs: bool = False) -> dict[str, tu
     return arrays
 
 
-def _manifest(cfg, roots: list[str], teacher_sha256: str, size: int, dim: int, pairs: bool = False) -> dict:
+def _manifest(cfg, roots: list[str], teacher_sha256: str, size: int, dim: int, pairs: bool = False,
+              pair_scale: float = 1.0) -> dict:
     doc = {"version": BANK_VERSION, "teacher": cfg.distill.teacher, "teacher_sha256": teacher_sha256,
            "size": int(size), "crop": int(cfg.data.crop), "cell": CELL, "descriptor_dim": int(dim),
            "datasets": [str(r) for r in roots], "seed": int(cfg.train.seed), "augment": asdict(cfg.data.augment)}
     if pairs:  # absent for single-image banks, so banks built before pair banks existed still match
         doc.update({"pairs": True, "homography_pairs": bool(cfg.data.homography_pairs),
                     "hard_light_repeat": int(cfg.data.hard_light_repeat)})
+        if pair_scale != 1.0:
+            doc["pair_scale"] = float(pair_scale)
     return doc
 
 
@@ -112,9 +116,11 @@ def _finish_growth(out: Path, shapes: dict) -> None:
             os.replace(out / f"{k}.npy.grow", out / f"{k}.npy")
 
 
-def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool = True, pairs: bool = False) -> dict:
+def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool = True, pairs: bool = False,
+               pair_scale: float = 1.0) -> dict:
     """Run ``cfg``'s teacher on samples ``0 .. size-1`` of its training stream (``pairs``: image 1 of its
-    pair stream, module docstring) and store their cell targets in ``out``; resumes a partial bank of the same settings, grows a smaller one (its
+    pair stream, module docstring; ``pair_scale > 1``: image 2 of each pair also scaled by a factor log-uniform in
+    ``[1/pair_scale, pair_scale]``, where sec. III-C's pipeline brings the pair to one scale) and store their cell targets in ``out``; resumes a partial bank of the same settings, grows a smaller one (its
     entries are kept: sample ``n`` is the same crop whatever the size) and cuts a larger one whose
     first ``size`` entries are built (a stopped long build then serves as a smaller bank at once).
     Returns the manifest."""
@@ -134,21 +140,24 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
                          f"(got size {size}, crop {cfg.data.crop})")
     if not cfg.data.datasets:
         raise ValueError("distill-bank: the config must name its training data sets (data.datasets)")
+    if pair_scale != 1.0 and not (pairs and math.isfinite(pair_scale) and pair_scale > 1.0):
+        raise ValueError(f"distill-bank: --pair-scale scales image 2 of a pair bank: it needs --pairs and a finite "
+                         f"factor > 1 (got {pair_scale})")
     out = Path(out)
     teacher = load(cfg.distill.teacher).eval()
     for p in teacher.parameters():
         p.requires_grad_(False)
     dim = int(teacher.descriptor_dim)
     roots = list(cfg.data.datasets)
-    doc = _manifest(cfg, roots, weights_fingerprint(teacher), size, dim, pairs)
+    doc = _manifest(cfg, roots, weights_fingerprint(teacher), size, dim, pairs, pair_scale)
     shapes = _arrays(size, cfg.data.crop, dim, pairs)
     if (out / "bank.json").is_file():
         old = read_manifest(out)
         done = int(old.get("done", 0))
         same = json.loads(json.dumps({**doc, "size": None}))
         if {k: v for k, v in old.items() if k != "done"} | {"size": None} != same:
-            raise ValueError(f"{out / 'bank.json'}: a bank of other settings (teacher, crop, data or "
-                             f"augmentation differ); choose another --out")
+            raise ValueError(f"{out / 'bank.json'}: a bank of other settings (teacher, crop, data, "
+                             f"augmentation, --pairs or --pair-scale differ); choose another --out")
         if int(old["size"]) > size and done < size:
             raise ValueError(f"{out / 'bank.json'}: holds {old['size']} entries ({done} built), more than "
                              f"--size {size}; a bank only grows, or is cut to entries already built "
@@ -171,7 +180,7 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
         _write_manifest(out, {**doc, "done": 0})
     if pairs:
         data = PairTrainingSet(roots, "train", cfg.data.augment, cfg.data.crop, cfg.train.seed,
-                               cfg.data.homography_pairs, cfg.data.hard_light_repeat)
+                               cfg.data.homography_pairs, cfg.data.hard_light_repeat, pair_scale)
     else:
         data = SingleImageSet(roots, "train", cfg.data.augment, cfg.data.crop, cfg.train.seed, train=True)
     if cfg.runtime.threads:
