@@ -219,19 +219,16 @@ class DistillLossConfig:
                              "contrast is between keypoint cells)")
         if self.pair_weight < 0:
             raise ValueError(f"loss.config.pair_weight must be >= 0, got {self.pair_weight}")
-        if self.pair_weight and (self.detection_target, self.descriptor_sampling, self.descriptor_loss) != (
-                "cell", "bilinear", "infonce"):
-            raise ValueError("loss.config.pair_weight needs detection_target='cell', descriptor_sampling='bilinear' "
-                             "and descriptor_loss='infonce' (its term reads the teacher's cell peaks)")
         if not self.temperature > 0:
             raise ValueError(f"loss.config.temperature must be > 0, got {self.temperature}")
         if not (self.scale_views == 0.0 or 0.0 < self.scale_views <= 1.0) or self.scale_weight < 0:
             raise ValueError(f"loss.config.scale_views must be 0 (off) or in (0, 1] and scale_weight >= 0, got "
                              f"{self.scale_views}, {self.scale_weight}")
-        if self.scale_views and (self.detection_target, self.descriptor_sampling, self.descriptor_loss) != (
-                "cell", "bilinear", "infonce"):
-            raise ValueError("loss.config.scale_views needs detection_target='cell', descriptor_sampling='bilinear' "
-                             "and descriptor_loss='infonce' (its terms read the teacher's cell peaks)")
+        for name in ("scale_views", "pair_weight"):
+            if getattr(self, name) and (self.detection_target, self.descriptor_sampling, self.descriptor_loss) != (
+                    "cell", "bilinear", "infonce"):
+                raise ValueError(f"loss.config.{name} needs detection_target='cell', descriptor_sampling='bilinear' "
+                                 f"and descriptor_loss='infonce' (its terms read the teacher's cell peaks)")
 
 
 def pool_teacher_descriptors(des_t: Tensor, size: tuple[int, int]) -> Tensor:
@@ -263,12 +260,17 @@ def cell_peaks(det_t: Tensor, cell: int) -> tuple[Tensor, Tensor]:
     return value, index
 
 
+def pick_at_peaks(maps: Tensor, index: Tensor, cell: int) -> Tensor:
+    """The values of ``maps (B, C, H, W)`` at each cell's peak ``index (B, 1, H/cell, W/cell)``: ``(B, C, H/cell,
+    W/cell)``, as they are (NaN kept)."""
+    b, d, h, w = maps.shape
+    cells = F.pixel_unshuffle(maps, cell).view(b, d, cell * cell, h // cell, w // cell)
+    return cells.gather(2, index.unsqueeze(1).expand(b, d, 1, h // cell, w // cell)).squeeze(2)
+
+
 def gather_at_peaks(des_t: Tensor, index: Tensor, cell: int) -> Tensor:
     """Teacher descriptors ``(B, D, H, W)`` at each cell's peak ``index (B, 1, H/cell, W/cell)``, unit length."""
-    b, d, h, w = des_t.shape
-    cells = F.pixel_unshuffle(des_t, cell).view(b, d, cell * cell, h // cell, w // cell)
-    picked = cells.gather(2, index.unsqueeze(1).expand(b, d, 1, h // cell, w // cell)).squeeze(2)
-    return F.normalize(loss_dtype(picked), dim=1)
+    return F.normalize(loss_dtype(pick_at_peaks(des_t, index, cell)), dim=1)
 
 
 def peak_grid(index: Tensor, cell: int, offset: Tensor | None = None) -> Tensor:
@@ -301,7 +303,13 @@ def sample_at_peaks(des_s: Tensor, index: Tensor, cell: int, jitter: float = 0.0
     if jitter:  # up to ``jitter`` input pixels along each axis: 2 j / (cell * w) in grid units
         size = torch.tensor([index.shape[3] * cell, index.shape[2] * cell], dtype=grid.dtype, device=grid.device)
         grid = grid + (torch.rand_like(grid) * 2.0 - 1.0) * (2.0 * jitter / size)
-    out = F.grid_sample(loss_dtype(des_s), grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return sample_at(des_s, grid)
+
+
+def sample_at(des: Tensor, grid: Tensor) -> Tensor:
+    """``des (B, D, h', w')`` read bilinearly at ``grid (B, h, w, 2)`` (``grid_sample`` coordinates, border padding),
+    unit length ``(B, D, h, w)``."""
+    out = F.grid_sample(loss_dtype(des), grid, mode="bilinear", padding_mode="border", align_corners=False)
     return F.normalize(out, dim=1)
 
 
@@ -436,9 +444,7 @@ class DistillLoss(nn.Module):
                 _, target_des, _, _, held, _ = targets
                 des_2, det_2 = unpack_output(pair, "pair", ("des", "det"))
                 grid, valid = flow_grid(pair["flow"].to(des_2.device), tuple(det_2.shape[2:]))
-                sampled = F.normalize(F.grid_sample(loss_dtype(des_2), grid, mode="bilinear", padding_mode="border",
-                                                    align_corners=False), dim=1)
-                pair_des = infonce_per_image(sampled, target_des, held & valid, self.config.temperature)
+                pair_des = infonce_per_image(sample_at(des_2, grid), target_des, held & valid, self.config.temperature)
                 total = total + self.config.pair_weight * torch.exp(-w1) * pair_des
                 extra["pair_descriptor"] = float(pair_des.detach())
 

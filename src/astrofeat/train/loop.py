@@ -181,6 +181,7 @@ class Trainer:
         else:
             self.train_set = SingleImageSet(roots, "train", d.augment, d.crop, t.seed, train=True)
         pair_weight = float(getattr(self.loss.config, "pair_weight", 0.0) or 0.0)
+        self.pair_views = bool(pair_weight)  # the student also runs on image 2 of a pair bank's entries
         if pair_weight and not (self.cfg.distill.bank and self.train_set.manifest.get("pairs")):
             raise ValueError(f"loss.config.pair_weight={pair_weight} reads image 2 of a pair bank: set distill.bank "
                              f"to one built with `astrofeat distill-bank --pairs` (got "
@@ -332,7 +333,7 @@ class Trainer:
             with torch.no_grad(), self._autocast():
                 t_out = self.teacher(self._prepare(batch["teacher"]))
         pair = None
-        if "student2" in batch and float(getattr(self.loss.config, "pair_weight", 0.0) or 0.0):
+        if self.pair_views:
             # a pair bank: image 2 runs in the same batch (both are ordinary images for the norm statistics)
             b = batch["student"].shape[0]
             with self._autocast():

@@ -63,16 +63,6 @@ def _manifest(cfg, roots: list[str], teacher_sha256: str, size: int, dim: int, p
     return doc
 
 
-def flow_at_peaks(aflow: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """``aflow (B, c, c, 2)`` (crop-2 pixels, NaN = none) at each cell's peak ``index (B, 1, c/8, c/8)``:
-    ``(B, 2, c/8, c/8)`` float32, the peak's position ``x, y`` in image 2."""
-    b, h, w = index.shape[0], index.shape[2], index.shape[3]
-    rows = torch.arange(h).view(1, h, 1) * CELL + torch.div(index[:, 0], CELL, rounding_mode="floor")
-    cols = torch.arange(w).view(1, 1, w) * CELL + index[:, 0] % CELL
-    batch = torch.arange(b).view(b, 1, 1)
-    return aflow[batch, rows, cols].permute(0, 3, 1, 2).float().contiguous()
-
-
 def read_manifest(root: str | Path) -> dict:
     """``bank.json`` of a bank folder; ValueError naming the file if it is missing or not a bank's."""
     path = Path(root) / "bank.json"
@@ -125,7 +115,7 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
     first ``size`` entries are built (a stopped long build then serves as a smaller bank at once).
     Returns the manifest."""
     from astrofeat.data.torch_datasets import PairTrainingSet, SingleImageSet
-    from astrofeat.losses.distill import teacher_cell_targets
+    from astrofeat.losses.distill import pick_at_peaks, teacher_cell_targets
     from astrofeat.models.registry import load, weights_fingerprint
     from astrofeat.stop import StopFlag
 
@@ -198,8 +188,8 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
             targets = teacher_cell_targets(teacher(x), CELL)
             if pairs:
                 arrays["image2"][done:end] = torch.stack([smp["image2"] for smp in samples]).numpy().astype(np.float16)
-                aflow = torch.stack([smp["aflow"] for smp in samples])
-                arrays["cell_flow"][done:end] = flow_at_peaks(aflow, targets["cell_index"]).numpy()
+                aflow = torch.stack([smp["aflow"] for smp in samples]).permute(0, 3, 1, 2)  # (B, 2, c, c): x, y
+                arrays["cell_flow"][done:end] = pick_at_peaks(aflow, targets["cell_index"], CELL).numpy()
             arrays["image"][done:end] = x.numpy().astype(np.float16)
             arrays["cell_max"][done:end] = targets["cell_max"].numpy()
             arrays["cell_index"][done:end] = targets["cell_index"].numpy().astype(np.uint8)
