@@ -253,3 +253,27 @@ def test_bad_input_is_named():
                                                                   np.random.default_rng(0))
     with pytest.raises(ValueError, match="projection"):
         AugmentConfig(projection=1.5).check()
+
+
+def test_student_gamma_raises_the_copy_to_a_power_in_range_and_is_off_by_default():
+    """``student_gamma``: the student's copy is ``teacher ** g`` with ``ln g ~ U(-ln l, ln l)`` (gain and noise off
+    here, so the copy is exactly a power of the crop); off (1.0), the copy of a gain-only config is the same
+    draw for draw as before the setting existed."""
+    from astrofeat.data.augment import _photometric, student_view
+
+    rng = np.random.default_rng(0)
+    crop = rng.uniform(0.05, 0.95, (16, 16)).astype(np.float32)
+    cfg = AugmentConfig(student_gamma=1.5)
+    exps = []
+    for seed in range(200):
+        out = student_view(crop, np.random.default_rng(seed), cfg)
+        g = np.log(out) / np.log(crop)
+        assert np.allclose(g, g.flat[0], rtol=1e-4)  # one power for the whole copy
+        exps.append(float(g.flat[0]))
+    assert 1 / 1.5 - 1e-4 <= min(exps) < 0.75 and 1.35 < max(exps) <= 1.5 + 1e-4
+    assert stats.kstest(np.log(exps), stats.uniform(-math.log(1.5), 2 * math.log(1.5)).cdf).pvalue > 0.01
+    off = AugmentConfig(student_gain=1.3)
+    np.testing.assert_array_equal(student_view(crop, np.random.default_rng(5), off),
+                                  _photometric(crop.copy(), np.random.default_rng(5), 0.0, 1.3))
+    with pytest.raises(ValueError, match="student_gamma"):
+        AugmentConfig(student_gamma=0.8).check()

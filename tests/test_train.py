@@ -616,6 +616,14 @@ def test_teacher_bank_holds_the_teachers_targets_resumes_and_trains(tiny, teache
     assert trainer.step == 4 and all(calls)  # the teacher ran for validation only, never in a step
     log = (tmp_path / "run" / "train.csv").read_text().splitlines()
     assert len(log) == 5 and all(math.isfinite(float(r.split(",")[1])) for r in log[1:])
+    # the student's own photometry is drawn as the bank is read: another one trains from the same bank; a
+    # setting the stored crops depend on is refused, naming the file and the setting
+    photometry = {**CELL_LOSS, "data.augment.student_gain": 2.0, "data.augment.student_gamma": 1.5}
+    Trainer(config(tiny, "lafe", "distill", steps=4, teacher=teacher, **photometry, **{"distill.bank": str(full)}),
+            tmp_path / "photometry")
+    with pytest.raises(ValueError, match=r"bank\.json: the bank was built with other data\.augment"):
+        Trainer(config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS,
+                       **{"distill.bank": str(full), "data.augment.gain": 1.5}), tmp_path / "other_gain")
     # scale views: a second student forward per step on the crop resized by s in [0.5, 1]
     scaled_cfg = config(tiny, "lafe", "distill", steps=10, teacher=teacher, **CELL_LOSS,
                         **{"distill.bank": str(full), "train.val_every": 100, "loss.config.scale_views": 0.5,
@@ -1014,3 +1022,53 @@ def test_pair_term_is_the_descriptor_term_when_image_2_is_image_1():
         assert fewer["pair_descriptor"] != pytest.approx(terms["descriptor"], rel=1e-4)
     with pytest.raises(ValueError, match="pair_weight"):
         DistillLossConfig(pair_weight=1.0)
+
+
+def test_pair_target_student_and_the_pair_detection_term():
+    """``pair_target='student'`` contrasts image 2 with the student's own image-1 descriptors at the peaks,
+    ``'both'`` adds the teacher's term; ``pair_detection`` is zero where image 2's 3x3-max detection at the
+    flow equals the teacher's peak value, and the mean squared log-odds gap over the used cells otherwise."""
+    from astrofeat.losses.distill import (DistillLoss, DistillLossConfig, infonce_per_image, log_odds, peak_grid,
+                                          sample_at_peaks)
+
+    torch.manual_seed(1)
+    base = dict(detection_target="cell", descriptor_target="peak", descriptor_sampling="bilinear",
+                descriptor_cells="held", descriptor_loss="infonce", pair_weight=1.0)
+    b, h, w = 2, 4, 5
+    des = torch.nn.functional.normalize(torch.randn(b, 16, h, w), dim=1)
+    des2 = torch.nn.functional.normalize(torch.randn(b, 16, h, w), dim=1)
+    teacher = {"cell_max": torch.rand(b, 1, h, w) * 0.4 + 0.55, "cell_index": torch.randint(0, 64, (b, 1, h, w)),
+               "cell_des": torch.nn.functional.normalize(torch.randn(b, 16, h, w), dim=1)}
+    grid = peak_grid(teacher["cell_index"], 8)
+    flow = torch.stack([(grid[..., 0] + 1) * 8 * w / 2 - 0.5, (grid[..., 1] + 1) * 8 * h / 2 - 0.5], dim=1)
+    # image 2's detection: constant per cell at a known value, so the 3x3 maximum at any peak of that cell
+    # away from the cell's edge is that value; peaks on an edge may see a neighbour: take all cells equal
+    value = 0.3
+    det2 = torch.full((b, 1, 8 * h, 8 * w), value)
+    det = torch.rand(b, 1, 8 * h, 8 * w)
+    held = teacher["cell_max"] >= 0.5
+    mine = sample_at_peaks(des, teacher["cell_index"], 8)
+    at_2 = sample_at_peaks(des2, teacher["cell_index"], 8)
+    terms = {}
+    for target in ("teacher", "student", "both"):
+        loss = DistillLoss(DistillLossConfig(**base, pair_target=target, pair_detection=True))
+        _, terms[target] = loss({"des": des, "det": det}, teacher, pair={"des": des2, "det": det2, "flow": flow})
+    want_t = float(infonce_per_image(at_2, teacher["cell_des"], held, 0.1))
+    want_s = float(infonce_per_image(at_2, mine, held, 0.1))
+    assert terms["teacher"]["pair_descriptor"] == pytest.approx(want_t, rel=1e-5)
+    assert terms["student"]["pair_descriptor"] == pytest.approx(want_s, rel=1e-5)
+    assert terms["both"]["pair_descriptor"] == pytest.approx(want_t + want_s, rel=1e-5)
+    gap = (log_odds(torch.tensor(value)) - log_odds(teacher["cell_max"][held])).pow(2).mean()
+    assert terms["student"]["pair_detection"] == pytest.approx(float(gap), rel=1e-5)
+    # the detection term enters the total only when asked
+    off = DistillLoss(DistillLossConfig(**base, pair_target="student"))
+    on = DistillLoss(DistillLossConfig(**base, pair_target="student", pair_detection=True))
+    t_off, _ = off({"des": des, "det": det}, teacher, pair={"des": des2, "det": det2, "flow": flow})
+    t_on, _ = on({"des": des, "det": det}, teacher, pair={"des": des2, "det": det2, "flow": flow})
+    assert float((t_on - t_off).detach()) == pytest.approx(2.0 * float(gap), rel=1e-4)  # w2 = 0: weight 2 exp(0)
+    # image 2 detecting exactly the teacher's peak value there: no detection gap
+    flat = {**teacher, "cell_max": torch.full((b, 1, h, w), 0.8)}
+    _, same = on({"des": des, "det": det}, flat, pair={"des": des2, "det": torch.full_like(det2, 0.8), "flow": flow})
+    assert same["pair_detection"] == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="pair_target"):
+        DistillLossConfig(**base, pair_target="other")

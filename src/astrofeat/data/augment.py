@@ -53,6 +53,8 @@ class AugmentConfig:
         published configs).
     rotation_deg: lambda_r of eq. 14, degrees. projection: lambda_p of eq. 14.
     student_gain: lambda_g^st (LAFE only). student_noise: lambda_sigma^st (LAFE only).
+    student_gamma: lambda_gamma^st (LAFE only; not in the paper): the student's copy raised to a power
+        gamma with ln gamma ~ U(-ln lambda, ln lambda) before its gain (1 = off).
     """
 
     min_edge: int = 256
@@ -65,12 +67,13 @@ class AugmentConfig:
     projection: float = 0.701
     student_gain: float = 1.0
     student_noise: float = 0.0
+    student_gamma: float = 1.0
 
     def check(self) -> "AugmentConfig":
         if not 0 < self.min_edge <= self.max_edge:
             raise ValueError(f"augment: need 0 < min_edge <= max_edge, got {self.min_edge}, {self.max_edge}")
-        if self.pyramid_k < 1 or self.gain < 1 or self.student_gain < 1:
-            raise ValueError("augment: pyramid_k, gain and student_gain must be >= 1 (1 = off)")
+        if self.pyramid_k < 1 or self.gain < 1 or self.student_gain < 1 or self.student_gamma < 1:
+            raise ValueError("augment: pyramid_k, gain, student_gain and student_gamma must be >= 1 (1 = off)")
         if self.noise < 0 or self.student_noise < 0 or self.rotation_deg < 0:
             raise ValueError("augment: noise, student_noise and rotation_deg must be >= 0")
         if not 0 <= self.projection < 1:
@@ -384,9 +387,13 @@ class SingleImageAugmenter:
 
 
 def student_view(teacher: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> np.ndarray:
-    """The student's copy of a teacher crop: its own gain (``student_gain``) and Gaussian noise
-    (``student_noise``), clipped to [0, 1]; float32 of the crop's shape."""
-    student = _photometric(np.array(teacher, np.float32), rng, 0.0, cfg.student_gain)
+    """The student's copy of a teacher crop: its own gamma (``student_gamma``, when set), gain
+    (``student_gain``) and Gaussian noise (``student_noise``), clipped to [0, 1]; float32 of the crop's shape."""
+    student = np.array(teacher, np.float32)
+    if cfg.student_gamma > 1:  # drawn only when set, so the gain and noise draws of other configs stay as they were
+        g = math.log(cfg.student_gamma)
+        student = np.power(np.clip(student, 0.0, 1.0), np.float32(math.exp(rng.uniform(-g, g))))
+    student = _photometric(student, rng, 0.0, cfg.student_gain)
     if cfg.student_noise > 0:
         student = np.clip(student + rng.normal(0.0, cfg.student_noise, student.shape).astype(np.float32), 0, 1)
     return student.astype(np.float32)

@@ -107,7 +107,11 @@ asked, there, for the teacher's descriptor of image 1:
 
 (the contrast of ``descriptor_loss="infonce"``, negatives the same image's other held cells), weighted like the
 descriptor term, times ``pair_weight``. With the main term (``δ_1(p*_c) ≈ δ_t(c)``) it asks what matching compares:
-the student's descriptors of the same surface point in two real views.
+the student's descriptors of the same surface point in two real views. ``pair_target="student"`` contrasts
+image 2 with the student's own descriptors of image 1 at the peaks instead (``InfoNCE(δ_2(flow(p*_c)), δ_1(p*_c))``,
+gradients through both: what nearest-neighbour matching compares), ``"both"`` adds the two. ``pair_detection`` adds
+a repeatability term: the student's 3x3-max detection of image 2 at ``flow(p*_c)`` against the teacher's peak
+value of image 1, squared log-odds difference over the same cells, weighted like the detection term.
 
 ``w1`` and ``w2`` are ``nn.Parameter`` scalars (initialised to 0, as the paper's multitask
 weights); pass this module's parameters to the optimiser together with the student's. The teacher
@@ -180,6 +184,13 @@ class DistillLossConfig:
     # weight of the pair-view term (module docstring, "Pair views"; 0 = off): the student on image 2 of a pair
     # bank's entry, read where the teacher's peaks of image 1 land, against the teacher's descriptors there
     pair_weight: float = 0.0
+    # what image 2's descriptors are contrasted with (module docstring, "Pair views"): the teacher's of image 1
+    # ('teacher'), the student's own of image 1 ('student': both read by the student, as matching compares them),
+    # or both terms ('both')
+    pair_target: str = "teacher"
+    # the pair's detection term (module docstring): the student's detection on image 2, near where image 1's
+    # teacher peaks land, in log-odds against the teacher's peak value (False: the descriptor term alone)
+    pair_detection: bool = False
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple[str, ...]) -> None:
@@ -195,6 +206,7 @@ class DistillLossConfig:
         one_of("presence", ("bce", "logodds"))
         one_of("location", ("score", "odds"))
         one_of("scale_target", ("teacher", "student"))
+        one_of("pair_target", ("teacher", "student", "both"))
         if self.shift_views < 0 or (self.shift_views and not self.scale_views):
             raise ValueError(f"loss.config.shift_views translates the scale view: it needs scale_views > 0 and a "
                              f"shift >= 0 pixels, got shift_views={self.shift_views}, scale_views={self.scale_views}")
@@ -441,12 +453,13 @@ class DistillLoss(nn.Module):
                 total = total + self.config.scale_weight * view_total
                 extra = {"view_descriptor": float(view_des.detach()), "view_detection": float(view_det.detach())}
             if self.config.pair_weight and pair is not None:
-                _, target_des, _, _, held, _ = targets
-                des_2, det_2 = unpack_output(pair, "pair", ("des", "det"))
-                grid, valid = flow_grid(pair["flow"].to(des_2.device), tuple(det_2.shape[2:]))
-                pair_des = infonce_per_image(sample_at(des_2, grid), target_des, held & valid, self.config.temperature)
-                total = total + self.config.pair_weight * torch.exp(-w1) * pair_des
+                pair_des, pair_det = self._pair_terms(pair, des_s, targets)
+                pair_total = torch.exp(-w1) * pair_des
+                if self.config.pair_detection:
+                    pair_total = pair_total + 2.0 * torch.exp(-w2) * pair_det
+                total = total + self.config.pair_weight * pair_total
                 extra["pair_descriptor"] = float(pair_des.detach())
+                extra["pair_detection"] = float(pair_det.detach())
 
         terms = {
             "total": float(total.detach()),
@@ -457,6 +470,26 @@ class DistillLoss(nn.Module):
             **extra,
         }
         return total, terms
+
+    def _pair_terms(self, pair: Mapping[str, Tensor], des_s: Tensor, targets: tuple) -> tuple[Tensor, Tensor]:
+        """``L_pair``'s descriptor and detection terms on image 2 (module docstring, "Pair views")."""
+        _, target_des, t_max, t_idx, held, cell = targets
+        des_2, det_2 = unpack_output(pair, "pair", ("des", "det"))
+        grid, valid = flow_grid(pair["flow"].to(des_2.device), tuple(det_2.shape[2:]))
+        at_2 = sample_at(des_2, grid)
+        used = held & valid
+        t = self.config.temperature
+        descriptor = at_2.sum() * 0.0
+        if self.config.pair_target in ("teacher", "both"):
+            descriptor = descriptor + infonce_per_image(at_2, target_des, used, t)
+        if self.config.pair_target in ("student", "both"):
+            descriptor = descriptor + infonce_per_image(at_2, sample_at_peaks(des_s, t_idx, cell), used, t)
+        near = F.max_pool2d(loss_dtype(det_2), 3, stride=1, padding=1)
+        k = F.grid_sample(near, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        clip = (LOGODDS_MIN, LOGODDS_MAX)
+        gap = (log_odds(k).clamp(*clip) - log_odds(t_max).clamp(*clip)).pow(2)
+        detection = (gap * used).sum() / used.sum().clamp_min(1)
+        return descriptor, detection
 
     def _view_terms(self, view: Mapping[str, Tensor], target_des, t_max, t_idx, held, cell
                     ) -> tuple[Tensor, Tensor]:

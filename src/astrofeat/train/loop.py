@@ -198,10 +198,11 @@ class Trainer:
                                                  max_images=d.val_max)
 
     def _bank(self, roots: list[str]):
-        """The config's teacher bank, checked against this run: same teacher weights, crop, data, augmentation."""
+        """The config's teacher bank, checked against this run: same teacher weights, crop, data, augmentation (the
+        student's own photometry aside: it is drawn as the bank is read)."""
         from dataclasses import asdict
 
-        from astrofeat.train.teacher_bank import TeacherBankSet
+        from astrofeat.train.teacher_bank import TeacherBankSet, crop_augment
 
         d = self.cfg.data
         bank = TeacherBankSet(self.cfg.distill.bank, d.augment, self.cfg.train.seed)
@@ -209,7 +210,7 @@ class Trainer:
         wrong = [name for name, ok in (("teacher weights", m["teacher_sha256"] == self.teacher_sha256),
                                        ("data.crop", m["crop"] == d.crop),
                                        ("data.datasets", m["datasets"] == [str(r) for r in roots]),
-                                       ("data.augment", m["augment"] == json.loads(json.dumps(asdict(d.augment)))))
+                                       ("data.augment", crop_augment(m["augment"]) == crop_augment(asdict(d.augment))))
                  if not ok]
         if wrong:
             raise ValueError(f"{where}: the bank was built with other {', '.join(wrong)} than this run's config")

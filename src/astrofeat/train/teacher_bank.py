@@ -63,6 +63,16 @@ def _manifest(cfg, roots: list[str], teacher_sha256: str, size: int, dim: int, p
     return doc
 
 
+# the student's own photometry (augment.student_view), drawn when a bank is read: a bank's entries do not depend on it
+STUDENT_ONLY = ("student_gain", "student_noise", "student_gamma")
+
+
+def crop_augment(augment: dict) -> dict:
+    """The augmentation settings a bank's entries depend on: ``augment`` (a manifest's or ``asdict`` of an
+    AugmentConfig, JSON types) without the student-only ones."""
+    return {k: v for k, v in json.loads(json.dumps(augment)).items() if k not in STUDENT_ONLY}
+
+
 def read_manifest(root: str | Path) -> dict:
     """``bank.json`` of a bank folder; ValueError naming the file if it is missing or not a bank's."""
     path = Path(root) / "bank.json"
@@ -144,8 +154,8 @@ def build_bank(cfg, out: str | Path, size: int, batch: int = 8, progress: bool =
     if (out / "bank.json").is_file():
         old = read_manifest(out)
         done = int(old.get("done", 0))
-        same = json.loads(json.dumps({**doc, "size": None}))
-        if {k: v for k, v in old.items() if k != "done"} | {"size": None} != same:
+        same = json.loads(json.dumps({**doc, "size": None, "augment": crop_augment(doc["augment"])}))
+        if {k: v for k, v in old.items() if k != "done"} | {"size": None, "augment": crop_augment(old.get("augment", {}))} != same:
             raise ValueError(f"{out / 'bank.json'}: a bank of other settings (teacher, crop, data, "
                              f"augmentation, --pairs or --pair-scale differ); choose another --out")
         if int(old["size"]) > size and done < size:
