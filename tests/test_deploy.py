@@ -480,7 +480,8 @@ def test_sparse_descriptor_head_gives_the_dense_graphs_features(lafe) -> None:
 
 
 @pytest.mark.parametrize("overrides", [["stem=s4", "det_head=girb"], ["stem=s4dw"], ["stem=s4dw", "desc_kernel=1"],
-                                       ["stem=s4dw", "det_head=s4place"], ["stem=s4dw", "desc_blur=0.125"]])
+                                       ["stem=s4dw", "det_head=s4place"], ["stem=s4dw", "desc_blur=0.125"],
+                                       ["stem=s4dw", "desc_blur=0.125", "input_norm=lit_mean"]])
 def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overrides: list) -> None:
     """LAFE with a stride-4 stem (model.config.stem=s4 with the GIRB detection block det_head=girb, the
     factored stem s4dw, and that with a pointwise descriptor head desc_kernel=1): ORT equals torch on the

@@ -265,6 +265,42 @@ def test_lafe_fine_decoder_starts_as_the_upsampled_stride8_lafe() -> None:
         build("lafe", overrides=["fine=true"])
 
 
+def test_lafe_input_norm_makes_the_network_invariant_to_an_exposure_gain() -> None:
+    """input_norm=lit_mean: each image scaled by level / (mean of its pixels above the floor), so a gain that moves
+    no pixel across the floor leaves every output unchanged; an image with no lit pixel passes as it is; the
+    weights are those of the LAFE without it."""
+    from dataclasses import replace
+
+    from astrofeat.models.lafe import lit_mean_scale
+    from astrofeat.models.registry import build
+
+    torch.manual_seed(0)
+    x = torch.rand(2, 1, 64, 96) * 0.5 + 0.1
+    x[1, :, :20] = 0.0  # a dark sky band: left out of the mean
+    y = lit_mean_scale(x, 0.5, 0.05)
+    lit = x[1][x[1] > 0.05]
+    assert torch.allclose(y[1], x[1] * (0.5 / lit.mean()), rtol=1e-5)
+    assert torch.allclose(y[0][x[0] > 0.05].mean(), torch.tensor(0.5), rtol=1e-5)
+    dark = torch.full((1, 1, 8, 8), 0.01)
+    assert torch.equal(lit_mean_scale(dark, 0.5, 0.05), dark)
+    from astrofeat.models.registry import load
+
+    base = load("lafe").eval()  # shipped weights: a random network's outputs are nearly constant
+    net = build("lafe", replace(base.config, input_norm="lit_mean")).eval()
+    net.load_state_dict(base.state_dict())
+    with torch.no_grad():
+        a, b = net(x), net(x * 0.6)  # 0.6 * [0.1, 0.6] stays above the floor
+        c = base(x * 0.6)
+    for k in ("des", "det"):
+        assert torch.allclose(a[k], b[k], atol=1e-5), k
+        d = base(x)
+    assert float((d["des"] - c["des"]).abs().max()) > 1e-3  # without it the gain changes the outputs
+    with pytest.raises(ValueError, match="input_norm"):
+        build("lafe", overrides=["input_norm=percentile"])
+    with pytest.raises(ValueError, match="input_norm_level"):
+        build("lafe", overrides=["input_norm=lit_mean", "input_norm_level=0"])
+
+
 def test_lafe_desc_blur_smooths_the_stride8_map_only() -> None:
     """desc_blur=b: the raw stride-8 descriptor map filtered by [b, 1-2b, b] per axis (a constant map kept,
     edges replicated); detections and the weights are those of the unblurred LAFE."""

@@ -97,7 +97,10 @@ class LafeConfig:
     :class:`FineDecoder` of width ``fine_width``; the descriptor map's stride becomes 4. ``desc_blur`` (not in
     the paper; a fixed filter, no weights): the stride-8 descriptor map (before normalisation) is smoothed by
     the separable kernel ``[b, 1 - 2b, b]`` (edges replicated); ``b = 1/8`` is what averaging the bilinearly
-    read map over each 8x8 cell does (``tools/val_score.py --pool 8``)."""
+    read map over each 8x8 cell does (``tools/val_score.py --pool 8``). ``input_norm`` (not in the paper; no
+    weights): ``"lit_mean"`` scales each input image by ``input_norm_level / m``, ``m`` the mean of its pixels
+    above ``input_norm_floor`` (the lit surface; an image without such pixels is left as it is), so the network is
+    exactly invariant to an exposure gain, as the InstanceNorm U-Net teachers are; :func:`lit_mean_scale`."""
 
     backbone: str = "mn3"
     desc_se: bool = False
@@ -114,6 +117,24 @@ class LafeConfig:
     fine: bool = False
     fine_width: int = 32
     desc_blur: float = 0.0
+    input_norm: str = "none"
+    input_norm_level: float = 0.5
+    input_norm_floor: float = 0.05
+
+
+INPUT_NORMS = ("none", "lit_mean")
+
+
+def lit_mean_scale(x: torch.Tensor, level: float, floor: float) -> torch.Tensor:
+    """``x (B, 1, H, W)`` times ``level / m`` per image, ``m`` the mean of its pixels above ``floor`` (in float32;
+    an image with none is returned unchanged): a gain ``g x`` gives the same output as ``x`` while no pixel crosses
+    ``floor``."""
+    xf = x.float()
+    lit = (xf > floor).to(xf.dtype)
+    count = lit.sum(dim=(1, 2, 3), keepdim=True)
+    mean = (xf * lit).sum(dim=(1, 2, 3), keepdim=True) / count.clamp_min(1.0)
+    scale = torch.where(count > 0, level / mean.clamp_min(floor), torch.ones_like(mean))
+    return (xf * scale).to(x.dtype)
 
 
 def descriptor_girb(backbone: str, c_in: int, cfg: LafeConfig) -> GIRBConfig:
@@ -172,6 +193,11 @@ class LAFE(DenseFeatureNet):
             nn.init.zeros_(self.context[1][1].weight)  # the context starts switched off
         self.descriptor = nn.Sequential(GIRB(descriptor_girb(cfg.backbone, c, cfg)),
                                         nn.Conv2d(cfg.desc_channels, cfg.descriptor_dim, 1))
+        if cfg.input_norm not in INPUT_NORMS:
+            raise ValueError(f"LAFE input_norm {cfg.input_norm!r} not in {INPUT_NORMS}")
+        if cfg.input_norm != "none" and not (cfg.input_norm_level > 0 and 0 <= cfg.input_norm_floor < 1):
+            raise ValueError(f"LAFE input_norm_level must be > 0 and input_norm_floor in [0, 1), got "
+                             f"{cfg.input_norm_level}, {cfg.input_norm_floor}")
         if not 0.0 <= cfg.desc_blur < 0.5:
             raise ValueError(f"LAFE desc_blur must be in [0, 0.5), got {cfg.desc_blur}")
         if cfg.desc_blur:  # fixed, not a weight: not in the state dict, so any LAFE's weights load
@@ -200,6 +226,8 @@ class LAFE(DenseFeatureNet):
 
     def forward(self, x: torch.Tensor, raw: bool = False) -> dict[str, torch.Tensor]:
         self.check_input(x)
+        if self.config.input_norm == "lit_mean":
+            x = lit_mean_scale(x, self.config.input_norm_level, self.config.input_norm_floor)
         f = f4 = self.backbone[0](x)  # the stem's map; (B, C4, H/4, W/4) for a stride-4 stem
         for block in list(self.backbone)[1:]:
             f = block(f)
