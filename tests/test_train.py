@@ -1072,3 +1072,40 @@ def test_pair_target_student_and_the_pair_detection_term():
     assert same["pair_detection"] == pytest.approx(0.0, abs=1e-9)
     with pytest.raises(ValueError, match="pair_target"):
         DistillLossConfig(**base, pair_target="other")
+
+
+def test_shift_consistency_is_zero_for_an_equivariant_map_and_reads_the_moved_peaks():
+    """A view whose maps are the original's translated by (dx, dy) = one whole cell gives no detection gap, and its
+    descriptor term is the main InfoNCE over the held peaks that stay inside; another view has a gap; the
+    term enters the total with its weight."""
+    from astrofeat.losses.distill import DistillLoss, DistillLossConfig, infonce_per_image, sample_at_peaks
+
+    torch.manual_seed(2)
+    base = dict(detection_target="cell", descriptor_target="peak", descriptor_sampling="bilinear",
+                descriptor_cells="held", descriptor_loss="infonce", shift_consistency=1.0)
+    b, h, w = 2, 5, 6
+    des = torch.nn.functional.normalize(torch.randn(b, 16, h, w), dim=1)
+    det = torch.rand(b, 1, 8 * h, 8 * w) * 0.9 + 0.05
+    teacher = {"cell_max": torch.rand(b, 1, h, w) * 0.4 + 0.55, "cell_index": torch.randint(0, 64, (b, 1, h, w)),
+               "cell_des": torch.nn.functional.normalize(torch.randn(b, 16, h, w), dim=1)}
+    teacher["cell_max"][:, :, h - 2:] = 0.1  # held peaks away from the bottom and right edges, where a moved
+    teacher["cell_max"][:, :, :, w - 2:] = 0.1  # bilinear read would meet the replicated edge
+    pad = torch.nn.functional.pad  # the maps moved one cell right and down, edges replicated (as shift_image does)
+    moved = {"des": pad(des, (1, 0, 1, 0), mode="replicate")[..., :h, :w],
+             "det": pad(det, (8, 0, 8, 0), mode="replicate")[..., : 8 * h, : 8 * w], "dx": 8, "dy": 8}
+    loss = DistillLoss(DistillLossConfig(**base, shift_consistency_px=8))
+    total, terms = loss({"des": des, "det": det}, teacher, shift=moved)
+    assert terms["shift_detection"] == pytest.approx(0.0, abs=1e-9)
+    inside = torch.zeros(b, 1, h, w, dtype=torch.bool)
+    inside[:, :, : h - 1, : w - 1] = True  # peaks moved one cell right and down stay in the map
+    held = teacher["cell_max"] >= 0.5
+    want = infonce_per_image(sample_at_peaks(des, teacher["cell_index"], 8), teacher["cell_des"], held & inside, 0.1)
+    assert terms["shift_descriptor"] == pytest.approx(float(want), rel=1e-5)
+    other = {**moved, "det": torch.rand_like(det)}
+    _, gap = loss({"des": des, "det": det}, teacher, shift=other)
+    assert gap["shift_detection"] > 0.1
+    plain, _ = DistillLoss(DistillLossConfig(**{**base, "shift_consistency": 0.0}))({"des": des, "det": det}, teacher,
+                                                                                    shift=moved)
+    assert float((total - plain).detach()) == pytest.approx(float(want), rel=1e-4)  # w1 = 0: weight exp(0); gap 0
+    with pytest.raises(ValueError, match="shift_consistency"):
+        DistillLossConfig(**{**base, "shift_consistency": -1.0})

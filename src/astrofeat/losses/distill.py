@@ -113,6 +113,17 @@ gradients through both: what nearest-neighbour matching compares), ``"both"`` ad
 a repeatability term: the student's 3x3-max detection of image 2 at ``flow(p*_c)`` against the teacher's peak
 value of image 1, squared log-odds difference over the same cells, weighted like the detection term.
 
+Shift consistency (``shift_consistency > 0``; not in the paper; session 21): the stride-8 student is not
+equivariant to translations that are not whole cells (Moon crops translated by 1-4 px keep 47-59 % of its
+keypoints within 2 px, against 75-86 % for the stride-1 teacher), and two camera views put the same surface at
+any phase of its grid. The student also runs on its crop translated by ``(dx, dy)`` whole pixels (uniform in
+``[-n, n]``, ``n = shift_consistency_px``, one draw per step) and is asked for the same map, translated:
+
+    L_shift = mean_p ( logodds K_v(p + d) - sg[logodds K(p)] )²  +  InfoNCE( δ_v(p*_c + d), δ_t(c) )
+
+(log-odds clipped as the presence term's; ``sg`` = no gradient; pixels within ``n + 1`` of an edge left out),
+weighted like the detection and descriptor terms, times ``shift_consistency``.
+
 ``w1`` and ``w2`` are ``nn.Parameter`` scalars (initialised to 0, as the paper's multitask
 weights); pass this module's parameters to the optimiser together with the student's. The teacher
 outputs are detached. The student's dense descriptors must be unit vectors (the model's ``des``);
@@ -191,6 +202,11 @@ class DistillLossConfig:
     # the pair's detection term (module docstring): the student's detection on image 2, near where image 1's
     # teacher peaks land, in log-odds against the teacher's peak value (False: the descriptor term alone)
     pair_detection: bool = False
+    # weight of the shift-consistency term (module docstring, "Shift consistency"; 0 = off): the student on its
+    # crop translated by up to ``shift_consistency_px`` whole pixels per axis must give the same detection map,
+    # translated, and the same descriptors at the moved peaks
+    shift_consistency: float = 0.0
+    shift_consistency_px: int = 7
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple[str, ...]) -> None:
@@ -231,12 +247,15 @@ class DistillLossConfig:
                              "contrast is between keypoint cells)")
         if self.pair_weight < 0:
             raise ValueError(f"loss.config.pair_weight must be >= 0, got {self.pair_weight}")
+        if self.shift_consistency < 0 or self.shift_consistency_px < 1:
+            raise ValueError(f"loss.config.shift_consistency must be >= 0 and shift_consistency_px >= 1, got "
+                             f"{self.shift_consistency}, {self.shift_consistency_px}")
         if not self.temperature > 0:
             raise ValueError(f"loss.config.temperature must be > 0, got {self.temperature}")
         if not (self.scale_views == 0.0 or 0.0 < self.scale_views <= 1.0) or self.scale_weight < 0:
             raise ValueError(f"loss.config.scale_views must be 0 (off) or in (0, 1] and scale_weight >= 0, got "
                              f"{self.scale_views}, {self.scale_weight}")
-        for name in ("scale_views", "pair_weight"):
+        for name in ("scale_views", "pair_weight", "shift_consistency"):
             if getattr(self, name) and (self.detection_target, self.descriptor_sampling, self.descriptor_loss) != (
                     "cell", "bilinear", "infonce"):
                 raise ValueError(f"loss.config.{name} needs detection_target='cell', descriptor_sampling='bilinear' "
@@ -415,8 +434,8 @@ class DistillLoss(nn.Module):
         self.w2 = nn.Parameter(torch.tensor(float(self.config.w2_init)))
 
     def forward(self, student: Mapping[str, Tensor], teacher: Mapping[str, Tensor], step: int | None = None,
-                view: Mapping[str, Tensor] | None = None, pair: Mapping[str, Tensor] | None = None
-                ) -> tuple[Tensor, dict[str, float]]:
+                view: Mapping[str, Tensor] | None = None, pair: Mapping[str, Tensor] | None = None,
+                shift: Mapping | None = None) -> tuple[Tensor, dict[str, float]]:
         """Total loss (scalar tensor) and its terms (floats, for logging).
 
         Args:
@@ -428,6 +447,8 @@ class DistillLoss(nn.Module):
             view: with ``scale_views``, the student's outputs ``des``, ``det`` on its image resized (any size).
             pair: with ``pair_weight``, the student's outputs ``des``, ``det`` on image 2 of a pair bank's entry and
                 its ``flow (B, 2, h, w)``: where each cell's teacher peak lands in image 2 (pixels, NaN = none).
+            shift: with ``shift_consistency``, the student's outputs ``des``, ``det`` on its images translated by
+                whole pixels ``dx``, ``dy`` (ints; content at ``(x, y)`` moved to ``(x + dx, y + dy)``).
 
         Terms: ``total``, ``descriptor`` (mean squared L2 distance per cell, in [0, 4]),
         ``detection`` (mean BCE per pixel), ``w1``, ``w2``.
@@ -460,6 +481,12 @@ class DistillLoss(nn.Module):
                 total = total + self.config.pair_weight * pair_total
                 extra["pair_descriptor"] = float(pair_des.detach())
                 extra["pair_detection"] = float(pair_det.detach())
+            if self.config.shift_consistency and shift is not None:
+                shift_des, shift_det = self._shift_terms(shift, det_s, targets)
+                total = total + self.config.shift_consistency * (torch.exp(-w1) * shift_des
+                                                                 + 2.0 * torch.exp(-w2) * shift_det)
+                extra["shift_descriptor"] = float(shift_des.detach())
+                extra["shift_detection"] = float(shift_det.detach())
 
         terms = {
             "total": float(total.detach()),
@@ -470,6 +497,27 @@ class DistillLoss(nn.Module):
             **extra,
         }
         return total, terms
+
+    def _shift_terms(self, shift: Mapping, det_s: Tensor, targets: tuple) -> tuple[Tensor, Tensor]:
+        """The shift-consistency terms (module docstring, "Shift consistency")."""
+        _, target_des, _, t_idx, held, cell = targets
+        des_v, det_v = unpack_output(shift, "shift", ("des", "det"))
+        dx, dy = int(shift["dx"]), int(shift["dy"])
+        h, w = det_s.shape[2:]
+        size = torch.tensor([w, h], dtype=torch.float32, device=det_s.device)
+        offset = torch.tensor([dx, dy], dtype=torch.float32, device=det_s.device) * 2.0 / size
+        grid = peak_grid(t_idx, cell, offset)
+        inside = ((grid.abs() <= 1.0).all(dim=-1))[:, None]
+        descriptor = infonce_per_image(sample_at(des_v, grid), target_des, held & inside, self.config.temperature)
+        # the view's map at (x + dx, y + dy) against the student's own (detached) at (x, y), away from the edges the
+        # translation replicates
+        m = self.config.shift_consistency_px + 1
+        y0, y1, x0, x1 = m, h - m, m, w - m
+        clip = (LOGODDS_MIN, LOGODDS_MAX)
+        mine = log_odds(loss_dtype(det_s[:, :, y0:y1, x0:x1]).detach()).clamp(*clip)
+        moved = log_odds(loss_dtype(det_v[:, :, y0 + dy:y1 + dy, x0 + dx:x1 + dx])).clamp(*clip)
+        detection = (moved - mine).pow(2).mean()
+        return descriptor, detection
 
     def _pair_terms(self, pair: Mapping[str, Tensor], des_s: Tensor, targets: tuple) -> tuple[Tensor, Tensor]:
         """``L_pair``'s descriptor and detection terms on image 2 (module docstring, "Pair views")."""

@@ -345,7 +345,8 @@ class Trainer:
         else:
             with self._autocast():
                 s_out = self.net(self._prepare(batch["student"]))
-        return call_loss(self.loss, s_out, t_out, step=t, view=self._scale_view(batch["student"]), pair=pair)
+        return call_loss(self.loss, s_out, t_out, step=t, view=self._scale_view(batch["student"]), pair=pair,
+                         shift=self._shift_view(batch["student"]))
 
     def _scale_view(self, image: torch.Tensor) -> dict | None:
         """The student's outputs on its images resized by s ~ U[scale_views, 1] (one s per step, from the
@@ -370,6 +371,17 @@ class Trainer:
         if offset is not None:
             out = {**out, "offset": offset.to(out["des"].device)}
         return out
+
+    def _shift_view(self, image: torch.Tensor) -> dict | None:
+        """The student's outputs on its images translated by whole pixels (dx, dy) uniform in [-n, n] per axis (one
+        draw per step from the seeded generator; loss.config.shift_consistency_px), or None when off."""
+        if not float(getattr(self.loss.config, "shift_consistency", 0.0) or 0.0):
+            return None
+        n = int(self.loss.config.shift_consistency_px)
+        dx, dy = (int(v) for v in torch.randint(-n, n + 1, (2,), generator=self.generator))
+        with self._autocast(), frozen_norm_statistics(self.model):
+            out = self.net(self._prepare(shift_image(image, dx, dy)))
+        return {**out, "dx": dx, "dy": dy}
 
     def _all_finite(self, flag: bool) -> bool:
         if self.world_size == 1:
