@@ -285,9 +285,11 @@ def test_lafe_input_norm_makes_the_network_invariant_to_an_exposure_gain() -> No
     assert torch.equal(lit_mean_scale(dark, 0.5, 0.05), dark)
     from astrofeat.models.registry import load
 
-    base = load("lafe").eval()  # shipped weights: a random network's outputs are nearly constant
-    net = build("lafe", replace(base.config, input_norm="lit_mean")).eval()
-    net.load_state_dict(base.state_dict())
+    shipped = load("lafe").eval()  # trained weights: a random network's outputs are nearly constant
+    base = build("lafe", replace(shipped.config, input_norm="none")).eval()
+    net = build("lafe", replace(shipped.config, input_norm="lit_mean")).eval()
+    base.load_state_dict(shipped.state_dict())
+    net.load_state_dict(shipped.state_dict())
     with torch.no_grad():
         a, b = net(x), net(x * 0.6)  # 0.6 * [0.1, 0.6] stays above the floor
         c = base(x * 0.6)
