@@ -621,6 +621,15 @@ def test_teacher_bank_holds_the_teachers_targets_resumes_and_trains(tiny, teache
     photometry = {**CELL_LOSS, "data.augment.student_gain": 2.0, "data.augment.student_gamma": 1.5}
     Trainer(config(tiny, "lafe", "distill", steps=4, teacher=teacher, **photometry, **{"distill.bank": str(full)}),
             tmp_path / "photometry")
+    # the shift-consistency view runs in the loop: its terms are logged
+    shifted = Trainer(config(tiny, "lafe", "distill", steps=2, teacher=teacher, **CELL_LOSS,
+                             **{"distill.bank": str(full), "train.val_every": 100, "loss.config.presence": "logodds",
+                                "loss.config.shift_consistency": 1.0, "loss.config.shift_consistency_px": 3}),
+                      tmp_path / "shifted")
+    shifted.fit()
+    rows = list(csv.DictReader(open(tmp_path / "shifted" / "train.csv")))
+    assert len(rows) == 2 and all(float(r["shift_detection"]) > 0 and math.isfinite(float(r["shift_descriptor"]))
+                                  for r in rows)  # the tiny bank holds too few peaks for a contrast: 0 there
     with pytest.raises(ValueError, match=r"bank\.json: the bank was built with other data\.augment"):
         Trainer(config(tiny, "lafe", "distill", steps=4, teacher=teacher, **CELL_LOSS,
                        **{"distill.bank": str(full), "data.augment.gain": 1.5}), tmp_path / "other_gain")
@@ -1107,5 +1116,22 @@ def test_shift_consistency_is_zero_for_an_equivariant_map_and_reads_the_moved_pe
     plain, _ = DistillLoss(DistillLossConfig(**{**base, "shift_consistency": 0.0}))({"des": des, "det": det}, teacher,
                                                                                     shift=moved)
     assert float((total - plain).detach()) == pytest.approx(float(want), rel=1e-4)  # w1 = 0: weight exp(0); gap 0
+    # the trainer's translation (astrofeat.train.loop.shift_image) at an uneven (dx, dy): no gap; the axes swapped: a gap
+    from astrofeat.train.loop import shift_image
+
+    seven = DistillLoss(DistillLossConfig(**base))
+    for (dx, dy), zero in (((3, -5), True), ((-5, 3), False)):
+        view = {"des": des, "det": shift_image(det, 3, -5), "dx": dx, "dy": dy}
+        _, t = seven({"des": des, "det": det}, teacher, shift=view)
+        assert (t["shift_detection"] == pytest.approx(0.0, abs=1e-9)) == zero
+    # the descriptors are read at the peaks moved along x only: a map moved one cell right matches, one moved down not
+    mine = infonce_per_image(sample_at_peaks(des, teacher["cell_index"], 8), teacher["cell_des"], held, 0.1)
+    right = {"des": pad(des, (1, 0, 0, 0), mode="replicate")[..., :w], "det": det, "dx": 8, "dy": 0}
+    down = {"des": pad(des, (0, 0, 1, 0), mode="replicate")[..., :h, :], "det": det, "dx": 8, "dy": 0}
+    a = loss({"des": des, "det": det}, teacher, shift=right)[1]["shift_descriptor"]
+    b = loss({"des": des, "det": det}, teacher, shift=down)[1]["shift_descriptor"]
+    assert a == pytest.approx(float(mine), rel=1e-5) and b != pytest.approx(float(mine), rel=1e-3)
+    with pytest.raises(ValueError, match="shift_consistency_px"):
+        seven({"des": des, "det": det}, teacher, shift={**moved, "dx": 9})
     with pytest.raises(ValueError, match="shift_consistency"):
         DistillLossConfig(**{**base, "shift_consistency": -1.0})

@@ -504,6 +504,11 @@ class DistillLoss(nn.Module):
         des_v, det_v = unpack_output(shift, "shift", ("des", "det"))
         dx, dy = int(shift["dx"]), int(shift["dy"])
         h, w = det_s.shape[2:]
+        n = self.config.shift_consistency_px
+        if max(abs(dx), abs(dy)) > n or min(h, w) <= 2 * (n + 1) or tuple(det_v.shape) != tuple(det_s.shape):
+            raise ValueError(f"shift view: a translation of ({dx}, {dy}) px needs |dx|, |dy| <= shift_consistency_px = {n}, "
+                             f"a map of the student's size {tuple(det_s.shape)} (got {tuple(det_v.shape)}) and sides "
+                             f"above {2 * (n + 1)} px")
         size = torch.tensor([w, h], dtype=torch.float32, device=det_s.device)
         offset = torch.tensor([dx, dy], dtype=torch.float32, device=det_s.device) * 2.0 / size
         grid = peak_grid(t_idx, cell, offset)
