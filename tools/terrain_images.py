@@ -40,7 +40,6 @@ def shade(h, elev, az, albedo):
     hr = cv2.warpAffine(h, M, (big, big), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     t = math.tan(elev)
     x = np.arange(big, dtype=np.float32)[None, :]
-    lit = hr - x * (-t)  # height of the shadow line travelling with the light
     runmax = np.maximum.accumulate(hr + x * t, axis=1)
     shadow_r = ((hr + x * t) < runmax - 1e-3).astype(np.float32)
     Mi = cv2.invertAffineTransform(M)
