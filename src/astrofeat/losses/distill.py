@@ -392,6 +392,13 @@ def log_odds(k: Tensor, eps: float = 1e-6) -> Tensor:
     return torch.log(k) - torch.log1p(-k)
 
 
+def log_odds_gap(a: Tensor, b: Tensor) -> Tensor:
+    """Elementwise ``(logodds a - logodds b)²`` of two score maps, each log-odds clipped to
+    ``[LOGODDS_MIN, LOGODDS_MAX]`` (the ``presence="logodds"`` regression of every detection term)."""
+    clip = (LOGODDS_MIN, LOGODDS_MAX)
+    return (log_odds(a).clamp(*clip) - log_odds(b).clamp(*clip)).pow(2)
+
+
 def cell_detection_loss(det_s: Tensor, t_max: Tensor, t_idx: Tensor, held: Tensor, cell: int, eps: float = 1e-6,
                         presence: str = "bce", location: str = "score", location_top: float = 1.0) -> Tensor:
     """The cell detection term (module docstring): presence of the cells' maxima (BCE or log-odds
@@ -403,8 +410,7 @@ def cell_detection_loss(det_s: Tensor, t_max: Tensor, t_idx: Tensor, held: Tenso
     s_cells = F.pixel_unshuffle(det_s, cell)  # (B, cell², h, w)
     s_max = s_cells.amax(dim=1, keepdim=True)
     if presence == "logodds":
-        clip = (LOGODDS_MIN, LOGODDS_MAX)
-        presence_term = (log_odds(s_max).clamp(*clip) - log_odds(t_max).clamp(*clip)).pow(2).mean()
+        presence_term = log_odds_gap(s_max, t_max).mean()
     else:
         presence_term = binary_cross_entropy(s_max, t_max).mean()
     if location == "odds":
@@ -518,10 +524,9 @@ class DistillLoss(nn.Module):
         # translation replicates
         m = self.config.shift_consistency_px + 1
         y0, y1, x0, x1 = m, h - m, m, w - m
-        clip = (LOGODDS_MIN, LOGODDS_MAX)
-        mine = log_odds(loss_dtype(det_s[:, :, y0:y1, x0:x1]).detach()).clamp(*clip)
-        moved = log_odds(loss_dtype(det_v[:, :, y0 + dy:y1 + dy, x0 + dx:x1 + dx])).clamp(*clip)
-        detection = (moved - mine).pow(2).mean()
+        mine = loss_dtype(det_s[:, :, y0:y1, x0:x1]).detach()
+        moved = loss_dtype(det_v[:, :, y0 + dy:y1 + dy, x0 + dx:x1 + dx])
+        detection = log_odds_gap(moved, mine).mean()
         return descriptor, detection
 
     def _pair_terms(self, pair: Mapping[str, Tensor], des_s: Tensor, targets: tuple) -> tuple[Tensor, Tensor]:
@@ -539,9 +544,7 @@ class DistillLoss(nn.Module):
             descriptor = descriptor + infonce_per_image(at_2, sample_at_peaks(des_s, t_idx, cell), used, t)
         near = F.max_pool2d(loss_dtype(det_2), 3, stride=1, padding=1)
         k = F.grid_sample(near, grid, mode="bilinear", padding_mode="border", align_corners=False)
-        clip = (LOGODDS_MIN, LOGODDS_MAX)
-        gap = (log_odds(k).clamp(*clip) - log_odds(t_max).clamp(*clip)).pow(2)
-        detection = (gap * used).sum() / used.sum().clamp_min(1)
+        detection = (log_odds_gap(k, t_max) * used).sum() / used.sum().clamp_min(1)
         return descriptor, detection
 
     def _view_terms(self, view: Mapping[str, Tensor], target_des, t_max, t_idx, held, cell
@@ -554,8 +557,7 @@ class DistillLoss(nn.Module):
         near = F.max_pool2d(loss_dtype(det_v), 3, stride=1, padding=1)
         k = F.grid_sample(near, peak_grid(t_idx, cell, offset), mode="bilinear", padding_mode="border",
                           align_corners=False)
-        clip = (LOGODDS_MIN, LOGODDS_MAX)
-        detection = (log_odds(k).clamp(*clip) - log_odds(t_max).clamp(*clip)).pow(2).mean()
+        detection = log_odds_gap(k, t_max).mean()
         return descriptor, detection
 
     def _targets(self, des_s: Tensor, det_s: Tensor, teacher: Mapping[str, Tensor]) -> tuple:
