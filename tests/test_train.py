@@ -1133,5 +1133,38 @@ def test_shift_consistency_is_zero_for_an_equivariant_map_and_reads_the_moved_pe
     assert a == pytest.approx(float(mine), rel=1e-5) and b != pytest.approx(float(mine), rel=1e-3)
     with pytest.raises(ValueError, match="shift_consistency_px"):
         seven({"des": des, "det": det}, teacher, shift={**moved, "dx": 9})
+
+
+def test_shift_dense_term_is_zero_for_a_translated_descriptor_map_only_where_cells_are_held():
+    """``shift_dense``: a view whose descriptor map is the original's moved by one cell gives no dense gap; a
+    different map gives one, counted in the held cells only and weighted into the total; the option needs the
+    shift term."""
+    from astrofeat.losses.distill import DistillLoss, DistillLossConfig
+
+    torch.manual_seed(3)
+    base = dict(detection_target="cell", descriptor_target="peak", descriptor_sampling="bilinear",
+                descriptor_cells="held", descriptor_loss="infonce", shift_consistency=1.0, shift_consistency_px=8)
+    b, h, w = 2, 6, 7
+    des = torch.nn.functional.normalize(torch.randn(b, 16, h, w), dim=1)
+    det = torch.rand(b, 1, 8 * h, 8 * w) * 0.9 + 0.05
+    teacher = {"cell_max": torch.rand(b, 1, h, w) * 0.4 + 0.55, "cell_index": torch.randint(0, 64, (b, 1, h, w)),
+               "cell_des": torch.nn.functional.normalize(torch.randn(b, 16, h, w), dim=1)}
+    teacher["cell_max"][:, :, h - 2:] = 0.1  # held cells away from the bottom and right edges, where the map moved
+    teacher["cell_max"][:, :, :, w - 2:] = 0.1  # by a whole cell has lost the original's last cell
+    pad = torch.nn.functional.pad
+    moved = {"des": pad(des, (1, 0, 1, 0), mode="replicate")[..., :h, :w],
+             "det": pad(det, (8, 0, 8, 0), mode="replicate")[..., : 8 * h, : 8 * w], "dx": 8, "dy": 8}
+    dense = DistillLoss(DistillLossConfig(**base, shift_dense=2.0, shift_dense_step=2))
+    total, terms = dense({"des": des, "det": det}, teacher, shift=moved)
+    assert terms["shift_dense"] == pytest.approx(0.0, abs=1e-5)
+    other = {**moved, "des": torch.nn.functional.normalize(torch.randn_like(des), dim=1)}
+    total2, t2 = dense({"des": des, "det": det}, teacher, shift=other)
+    plain2, p2 = DistillLoss(DistillLossConfig(**base))({"des": des, "det": det}, teacher, shift=other)
+    assert t2["shift_dense"] > 0.3
+    assert float((total2 - plain2).detach()) == pytest.approx(2.0 * t2["shift_dense"], rel=1e-4)  # w1 = 0
+    none = {**teacher, "cell_max": torch.full_like(teacher["cell_max"], 0.1)}  # no held cell: nothing to compare
+    assert dense({"des": des, "det": det}, none, shift=other)[1]["shift_dense"] == 0.0
+    with pytest.raises(ValueError, match="shift_dense"):
+        DistillLossConfig(**{**base, "shift_consistency": 0.0}, shift_dense=1.0)
     with pytest.raises(ValueError, match="shift_consistency"):
         DistillLossConfig(**{**base, "shift_consistency": -1.0})

@@ -122,7 +122,11 @@ any phase of its grid. The student also runs on its crop translated by ``(dx, dy
     L_shift = mean_p ( logodds K_v(p + d) - sg[logodds K(p)] )²  +  InfoNCE( δ_v(p*_c + d), δ_t(c) )
 
 (log-odds clipped as the presence term's; ``sg`` = no gradient; pixels within ``n + 1`` of an edge left out),
-weighted like the detection and descriptor terms, times ``shift_consistency``.
+weighted like the detection and descriptor terms, times ``shift_consistency``. ``shift_dense > 0`` (session 22)
+adds, weighted like the descriptor terms, a dense self-consistency of the descriptor map between the peaks,
+where the other view's keypoint may land:
+
+    L_dense = mean_{p in held cells, every shift_dense_step px} ( 1 - < δ_v(p + d), sg[δ(p)] > )
 
 ``w1`` and ``w2`` are ``nn.Parameter`` scalars (initialised to 0, as the paper's multitask
 weights); pass this module's parameters to the optimiser together with the student's. The teacher
@@ -207,6 +211,10 @@ class DistillLossConfig:
     # translated, and the same descriptors at the moved peaks
     shift_consistency: float = 0.0
     shift_consistency_px: int = 7
+    # dense descriptor self-consistency inside the shift term (module docstring; 0 = off): the view's descriptors
+    # every ``shift_dense_step`` px of the held cells against the student's own (detached) at the unmoved places
+    shift_dense: float = 0.0
+    shift_dense_step: int = 4
 
     def __post_init__(self) -> None:
         def one_of(name: str, allowed: tuple[str, ...]) -> None:
@@ -250,6 +258,10 @@ class DistillLossConfig:
         if self.shift_consistency < 0 or self.shift_consistency_px < 1:
             raise ValueError(f"loss.config.shift_consistency must be >= 0 and shift_consistency_px >= 1, got "
                              f"{self.shift_consistency}, {self.shift_consistency_px}")
+        if self.shift_dense < 0 or self.shift_dense_step < 1 or (self.shift_dense and not self.shift_consistency):
+            raise ValueError(f"loss.config.shift_dense is a part of the shift term: it needs shift_consistency > 0, "
+                             f"a weight >= 0 and shift_dense_step >= 1, got shift_dense={self.shift_dense}, "
+                             f"shift_dense_step={self.shift_dense_step}, shift_consistency={self.shift_consistency}")
         if not self.temperature > 0:
             raise ValueError(f"loss.config.temperature must be > 0, got {self.temperature}")
         if not (self.scale_views == 0.0 or 0.0 < self.scale_views <= 1.0) or self.scale_weight < 0:
@@ -489,8 +501,12 @@ class DistillLoss(nn.Module):
                 extra["pair_detection"] = float(pair_det.detach())
             if self.config.shift_consistency and shift is not None:
                 shift_des, shift_det = self._shift_terms(shift, det_s, targets)
-                total = total + self.config.shift_consistency * (torch.exp(-w1) * shift_des
-                                                                 + 2.0 * torch.exp(-w2) * shift_det)
+                shift_total = torch.exp(-w1) * shift_des + 2.0 * torch.exp(-w2) * shift_det
+                if self.config.shift_dense:
+                    dense = self._shift_dense_term(shift, des_s, targets)
+                    shift_total = shift_total + self.config.shift_dense * torch.exp(-w1) * dense
+                    extra["shift_dense"] = float(dense.detach())
+                total = total + self.config.shift_consistency * shift_total
                 extra["shift_descriptor"] = float(shift_des.detach())
                 extra["shift_detection"] = float(shift_det.detach())
 
@@ -528,6 +544,28 @@ class DistillLoss(nn.Module):
         moved = loss_dtype(det_v[:, :, y0 + dy:y1 + dy, x0 + dx:x1 + dx])
         detection = log_odds_gap(moved, mine).mean()
         return descriptor, detection
+
+    def _shift_dense_term(self, shift: Mapping, des_s: Tensor, targets: tuple) -> Tensor:
+        """``L_dense`` (module docstring, "Shift consistency"): ``1 - <δ_v(p + d), sg δ(p)>`` averaged over a
+        lattice of places ``p`` every ``shift_dense_step`` px (random phase per step) in the held cells, away
+        from the edges the translation replicates."""
+        held, cell = targets[4], targets[5]
+        des_v = unpack_output(shift, "shift", ("des",))[0]
+        dx, dy = int(shift["dx"]), int(shift["dy"])
+        h, w = held.shape[2] * cell, held.shape[3] * cell
+        m, step = self.config.shift_consistency_px + 1, self.config.shift_dense_step
+        y0, x0 = (m + torch.randint(0, step, (2,))).tolist()
+        ys = torch.arange(y0, h - m, step, device=des_s.device)
+        xs = torch.arange(x0, w - m, step, device=des_s.device)
+        gy, gx = torch.meshgrid((ys.float() + 0.5) * 2.0 / h - 1.0, (xs.float() + 0.5) * 2.0 / w - 1.0, indexing="ij")
+        grid = torch.stack([gx, gy], dim=-1).unsqueeze(0).expand(des_s.shape[0], -1, -1, -1)  # (B, ny, nx, 2)
+        offset = torch.tensor([2.0 * dx / w, 2.0 * dy / h], dtype=grid.dtype, device=grid.device)
+        mine = sample_at(des_s, grid).detach()  # (B, D, ny, nx)
+        moved = sample_at(des_v, grid + offset.view(1, 1, 1, 2))
+        used = held[:, :, torch.div(ys, cell, rounding_mode="floor")][:, :, :, torch.div(xs, cell, rounding_mode="floor")]
+        used = used.to(mine.dtype)
+        gap = 1.0 - (mine * moved).sum(dim=1, keepdim=True)
+        return (gap * used).sum() / used.sum().clamp_min(1.0)
 
     def _pair_terms(self, pair: Mapping[str, Tensor], des_s: Tensor, targets: tuple) -> tuple[Tensor, Tensor]:
         """``L_pair``'s descriptor and detection terms on image 2 (module docstring, "Pair views")."""
