@@ -511,11 +511,14 @@ def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overr
     assert_same_features(tex.extract(img), oex.extract(img))
 
 
-def test_fine_lafe_exports_with_its_stride4_descriptors(tmp_path: Path) -> None:
-    """LAFE with the stride-4 decoder (model.config.fine): the graph declares stride 4, runs whole (its
-    descriptor map is not the head pattern) and ORT's features are the torch path's."""
+@pytest.mark.parametrize("overrides", [["stem=s4dw", "fine=true"],
+                                       ["stem=s4dw", "fine=true", "desc_blur=0.125", "input_norm=lit_mean"]])
+def test_fine_lafe_exports_with_its_stride4_descriptors(tmp_path: Path, overrides: list) -> None:
+    """LAFE with the stride-4 decoder (model.config.fine; alone and with the shipped network's filter and input
+    normalisation): the graph declares stride 4, runs whole (its descriptor map is not the head pattern) and
+    ORT's features are the torch path's."""
     torch.manual_seed(2)
-    model = build("lafe", overrides=["stem=s4dw", "fine=true"]).eval()
+    model = build("lafe", overrides=overrides).eval()
     with torch.no_grad():
         model.detector.weight.mul_(30.0)
         for conv in (model.fine.descriptor, model.fine.place):  # zero-initialised: give them values to export
