@@ -433,6 +433,28 @@ def test_bench_acceptance_checks() -> None:
     assert scaling == {"LAFE ONNX fp32": True, "RootSIFT": False}
 
 
+def test_bench_exports_two_networks_of_one_family_to_their_own_files(tmp_path: Path) -> None:
+    """Two LAFE checkpoints in one bench run (e.g. the shipped network beside a candidate) each get their own
+    ONNX file carrying their own weights: a shared file name had made both rows time the last export."""
+    import onnx
+
+    from astrofeat.deploy.bench.plan import BenchConfig, prepare_methods
+    from astrofeat.extract.onnx_graph import META_PREFIX
+    from astrofeat.models.registry import read_checkpoint_meta
+
+    ckpts = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        ckpts.append(str(save_checkpoint(build("lafe", overrides=["stem=s4dw"]).eval(), tmp_path / f"net{seed}",
+                                         {"notes": "random, for tests"})))
+    cfg = BenchConfig(methods=tuple(f"{c}:onnx" for c in ckpts), exporter="torchscript")
+    methods = prepare_methods(cfg, tmp_path / "work", [], echo=lambda m: None)
+    assert len({m.path for m in methods}) == 2 and all(m.family == "lafe" for m in methods)
+    for m, c in zip(methods, ckpts):
+        meta = {p.key: p.value for p in onnx.load(m.path, load_external_data=False).metadata_props}
+        assert meta[META_PREFIX + "weights_sha256"] == read_checkpoint_meta(c)["weights_sha256"]
+
+
 def test_bench_command_defaults_are_the_plans() -> None:
     from astrofeat.deploy.bench.plan import DEFAULT_METHODS
     from astrofeat.deploy.commands import BENCH_METHODS

@@ -170,7 +170,10 @@ def _resolve(spec: str, cfg: BenchConfig, work: Path, images: list[Path], networ
         return Method(f"{family} torch", "torch", ckpt, family, weights=weights)
     key = (name, backend)
     if key not in onnx_files:
-        onnx_files[key] = _export(ckpt, work / f"{family}-{backend}.onnx", backend, cfg, images, echo)
+        # one file per network: two networks of one family (the shipped lafe and a checkpoint) must not share it
+        same = [n for n, v in networks.items() if v[2] == family]
+        stem = family if same.index(name) == 0 else f"{family}{same.index(name) + 1}"
+        onnx_files[key] = _export(ckpt, work / f"{stem}-{backend}.onnx", backend, cfg, images, echo)
     return Method(f"{family} ONNX {'int8' if backend == 'int8' else 'fp32'}", "onnx", onnx_files[key],
                   family, "int8" if backend == "int8" else "fp32", weights)
 
