@@ -404,6 +404,13 @@ def log_odds(k: Tensor, eps: float = 1e-6) -> Tensor:
     return torch.log(k) - torch.log1p(-k)
 
 
+def shift_offset(dx: int, dy: int, h: int, w: int, device=None) -> Tensor:
+    """A translation by ``(dx, dy)`` pixels of an ``h x w`` image in ``grid_sample`` units ``(2,)``
+    (``align_corners=False``: the image spans [-1, 1])."""
+    size = torch.tensor([w, h], dtype=torch.float32, device=device)
+    return torch.tensor([dx, dy], dtype=torch.float32, device=device) * 2.0 / size
+
+
 def log_odds_gap(a: Tensor, b: Tensor) -> Tensor:
     """Elementwise ``(logodds a - logodds b)²`` of two score maps, each log-odds clipped to
     ``[LOGODDS_MIN, LOGODDS_MAX]`` (the ``presence="logodds"`` regression of every detection term)."""
@@ -531,8 +538,7 @@ class DistillLoss(nn.Module):
             raise ValueError(f"shift view: a translation of ({dx}, {dy}) px needs |dx|, |dy| <= shift_consistency_px = {n}, "
                              f"a map of the student's size {tuple(det_s.shape)} (got {tuple(det_v.shape)}) and sides "
                              f"above {2 * (n + 1)} px")
-        size = torch.tensor([w, h], dtype=torch.float32, device=det_s.device)
-        offset = torch.tensor([dx, dy], dtype=torch.float32, device=det_s.device) * 2.0 / size
+        offset = shift_offset(dx, dy, h, w, det_s.device)
         grid = peak_grid(t_idx, cell, offset)
         inside = ((grid.abs() <= 1.0).all(dim=-1))[:, None]
         descriptor = infonce_per_image(sample_at(des_v, grid), target_des, held & inside, self.config.temperature)
@@ -559,9 +565,8 @@ class DistillLoss(nn.Module):
         xs = torch.arange(x0, w - m, step, device=des_s.device)
         gy, gx = torch.meshgrid((ys.float() + 0.5) * 2.0 / h - 1.0, (xs.float() + 0.5) * 2.0 / w - 1.0, indexing="ij")
         grid = torch.stack([gx, gy], dim=-1).unsqueeze(0).expand(des_s.shape[0], -1, -1, -1)  # (B, ny, nx, 2)
-        offset = torch.tensor([2.0 * dx / w, 2.0 * dy / h], dtype=grid.dtype, device=grid.device)
         mine = sample_at(des_s, grid).detach()  # (B, D, ny, nx)
-        moved = sample_at(des_v, grid + offset.view(1, 1, 1, 2))
+        moved = sample_at(des_v, grid + shift_offset(dx, dy, h, w, grid.device).view(1, 1, 1, 2))
         used = held[:, :, torch.div(ys, cell, rounding_mode="floor")][:, :, :, torch.div(xs, cell, rounding_mode="floor")]
         used = used.to(mine.dtype)
         gap = 1.0 - (mine * moved).sum(dim=1, keepdim=True)
