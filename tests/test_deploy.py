@@ -534,11 +534,15 @@ def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overr
 
 
 @pytest.mark.parametrize("overrides", [["stem=s4dw", "fine=true"],
-                                       ["stem=s4dw", "fine=true", "desc_blur=0.125", "input_norm=lit_mean"]])
+                                       ["stem=s4dw", "fine=true", "desc_blur=0.125", "input_norm=lit_mean"],
+                                       ["stem=s4dw", "fine=true", "desc_se=true"]])
 def test_fine_lafe_exports_with_its_stride4_descriptors(tmp_path: Path, overrides: list) -> None:
     """LAFE with the stride-4 decoder (model.config.fine; alone and with the shipped network's filter and input
-    normalisation): the graph declares stride 4, runs whole (its descriptor map is not the head pattern) and
-    ORT's features are the torch path's."""
+    normalisation; with squeeze-excitation in the stride-8 head, which the cell graph does not take): the graph
+    declares stride 4, its whole graph's maps are torch's, and the extractor cuts the graph before the decoder's
+    descriptor residual (onnx_fine) and computes it at the keypoints only (the stride-8 head on the cells it
+    reads, or densely), with the whole graph's keypoints and descriptors (float32 rounding), on one scale and on
+    a pyramid."""
     torch.manual_seed(2)
     model = build("lafe", overrides=overrides).eval()
     with torch.no_grad():
@@ -548,15 +552,54 @@ def test_fine_lafe_exports_with_its_stride4_descriptors(tmp_path: Path, override
     ckpt = save_checkpoint(model, tmp_path / "fine", {"notes": "random, for tests"})
     export_model(ckpt, tmp_path / "fine.onnx", exporter="torchscript")
     oex = OnnxExtractor(tmp_path / "fine.onnx", SINGLE, threads=1)
-    assert oex.head is None and oex.stride == 4
+    whole = OnnxExtractor(tmp_path / "fine.onnx", SINGLE, threads=1, sparse_head=False)
+    assert oex.head is None and oex.fine is not None and oex.stride == 4 and not whole.sparse
+    assert oex.fine.weight.shape == (model.config.descriptor_dim, model.config.fine_width)
+    assert (oex.fine.cells is None) == model.config.desc_se and oex.fine.blur == bool(model.config.desc_blur)
     tex = DenseExtractor(model, SINGLE)
     x = resize_image(_image(96, 128, seed=5), 128, 96)
-    a, b = tex.dense_maps(x), oex.dense_maps(x)
+    a, b = tex.dense_maps(x), whole.dense_maps(x)
     assert b["des"].shape[-2:] == (24, 32)
     for k in ("des", "det"):
         assert float(np.abs(a[k].reshape(b[k].shape) - b[k]).max()) < 1e-4, k
+    maps = oex.detection_maps(x)  # det with the place offsets, des_8 (or the head's input), the decoder's h
+    width = model.config.descriptor_dim if model.config.desc_se else model.backbone.out_channels
+    assert maps["coarse"].shape == (12, 16, width)  # channels-last
+    assert maps["hidden"].shape == (24, 32, model.config.fine_width)
+    np.testing.assert_allclose(maps["det"], b["det"], atol=1e-6, rtol=0)
     img = _image(200, 184, seed=6)
     assert_same_features(tex.extract(img), oex.extract(img))
+    for cfg in (SINGLE, DetectConfig(pyramid=True, min_size=64, detection_threshold=0.0)):
+        fa = OnnxExtractor(tmp_path / "fine.onnx", cfg, threads=1).extract(img)
+        fb = OnnxExtractor(tmp_path / "fine.onnx", cfg, threads=1, sparse_head=False).extract(img)
+        np.testing.assert_array_equal(fa.keypoints, fb.keypoints)
+        np.testing.assert_array_equal(fa.scores, fb.scores)
+        assert float(np.abs(fa.descriptors - fb.descriptors).max()) < 1e-5
+
+
+def test_fine_descriptors_at_the_map_edges_equal_the_dense_map() -> None:
+    """onnx_fine.fine_descriptors against the dense decoder map written out in numpy (torch's 2x bilinear
+    upsampling, the residual, the normalisation, sample_descriptors) at points on every edge and corner."""
+    import torch.nn.functional as F
+
+    from astrofeat.extract.detect import sample_descriptors
+    from astrofeat.extract.onnx_fine import fine_descriptors
+
+    rng = np.random.default_rng(3)
+    coarse = rng.normal(size=(6, 5, 7)).astype(np.float32)
+    hidden = rng.normal(size=(4, 10, 14)).astype(np.float32)
+    weight, bias = rng.normal(size=(6, 4)).astype(np.float32), rng.normal(size=6).astype(np.float32)
+    up = F.interpolate(torch.from_numpy(coarse)[None], size=(10, 14), mode="bilinear", align_corners=False)[0].numpy()
+    dense = up + np.einsum("de,ehw->dhw", weight, hidden) + bias[:, None, None]
+    dense /= np.maximum(np.linalg.norm(dense, axis=0, keepdims=True), 1e-12)
+    xy = np.array([[0, 0], [55, 39], [0, 39], [55, 0], [3, 17], [21, 1], [54, 20], [30, 38], [13.7, 22.2]])
+    xy = np.concatenate([xy, rng.uniform([0, 0], [56, 40], size=(50, 2))])
+    c_hwc, h_hwc = coarse.transpose(1, 2, 0).copy(), hidden.transpose(1, 2, 0).copy()  # the function's layout
+    got = fine_descriptors(c_hwc, h_hwc, weight, bias, 1e-12, xy)
+    np.testing.assert_allclose(got, sample_descriptors(dense, xy, 4), atol=1e-5, rtol=0)
+    assert fine_descriptors(c_hwc, h_hwc, weight, bias, 1e-12, np.zeros((0, 2))).shape == (0, 6)
+    with pytest.raises(ValueError, match="2x decoder"):
+        fine_descriptors(c_hwc, h_hwc[:9], weight, bias, 1e-12, xy)
 
 
 def test_graphs_without_the_head_pattern_run_whole(tmp_path: Path) -> None:

@@ -52,27 +52,38 @@ def _attrs(node) -> dict:
     return {a.name: helper.get_attribute_value(a) for a in node.attribute}
 
 
-def split_descriptor_head(model) -> HeadGraphs | None:
-    """The detection graph and the cell graph of an ``onnx.ModelProto`` with LAFE's head, or None."""
-    from onnx import numpy_helper
+class _GraphIndex:
+    """Producers and constant values of a graph's tensors, for pattern matching."""
 
-    g = model.graph
-    producer = {o: n for n in g.node for o in n.output}
-    inits = {i.name: i for i in g.initializer}
-    consts = {n.output[0]: n for n in g.node if n.op_type == "Constant"}
+    def __init__(self, model) -> None:
+        g = model.graph
+        self.producer = {o: n for n in g.node for o in n.output}
+        self.inits = {i.name: i for i in g.initializer}
+        self.consts = {n.output[0]: n for n in g.node if n.op_type == "Constant"}
 
-    def array(name: str):
-        if name in inits:
-            return numpy_helper.to_array(inits[name])
-        if name in consts:
-            return numpy_helper.to_array(_attrs(consts[name])["value"])
+    def array(self, name: str):
+        """The value of a constant tensor (an initializer, a Constant, or an Identity of one: the TorchScript
+        exporter shares equal initializers that way), else None."""
+        from onnx import numpy_helper
+
+        for _ in range(8):
+            if name in self.inits:
+                return numpy_helper.to_array(self.inits[name])
+            if name in self.consts:
+                return numpy_helper.to_array(_attrs(self.consts[name])["value"])
+            n = self.producer.get(name)
+            if n is None or n.op_type != "Identity":
+                return None
+            name = n.input[0]
         return None
 
-    def conv(name: str, depthwise: bool):
-        n = producer.get(name)
+    def conv(self, name: str, depthwise: bool):
+        """``(node, weight, bias)`` if ``name`` is a stride-1 Conv with constant weights and bias: a 1x1 conv, or
+        with ``depthwise`` an odd kxk depthwise conv with 'same' zero padding; else None."""
+        n = self.producer.get(name)
         if n is None or n.op_type != "Conv" or len(n.input) < 3:
             return None
-        w, b, a = array(n.input[1]), array(n.input[2]), _attrs(n)
+        w, b, a = self.array(n.input[1]), self.array(n.input[2]), _attrs(n)
         if w is None or b is None or a.get("strides", [1, 1]) != [1, 1] or a.get("dilations", [1, 1]) != [1, 1]:
             return None
         k = w.shape[-1]
@@ -84,39 +95,55 @@ def split_descriptor_head(model) -> HeadGraphs | None:
             return None
         return n, w.astype(np.float32), b.astype(np.float32)
 
-    def activation(name: str):
-        n = producer.get(name)
+    def activation(self, name: str):
+        n = self.producer.get(name)
         if n is None or n.op_type not in ACTIVATIONS:
             return None
-        extra = [array(i) for i in n.input[1:] if i]
+        extra = [self.array(i) for i in n.input[1:] if i]
         return None if any(e is None for e in extra) else (n, extra)
 
-    div = producer.get("des")
-    if div is None or div.op_type != "Div":
-        return None
-    top = div.input[0]
-    blur = _edge_blur(producer, top, array)
-    if blur is not None:  # des = normalise(filter3x3(pad_edge(final conv)))
-        blur_weights, top = blur
-    final = conv(top, False)
-    eps = _normalisation_eps(producer, div, array)
-    if final is None or eps is None:
-        return None
-    project = conv(final[0].input[0], False)
-    act2 = project and activation(project[0].input[0])
-    dw = act2 and conv(act2[0].input[0], True)
-    act1 = dw and activation(dw[0].input[0])
-    expand = act1 and conv(act1[0].input[0], False)
+
+def match_head(index: _GraphIndex, top: str) -> dict | None:
+    """LAFE's descriptor head ending at tensor ``top`` (its raw map: the final 1x1 conv, or the fixed 3x3 edge
+    filter of it), as its pieces (expand, act1, dw, act2, project, final, blur, feature), or None."""
+    blur = _edge_blur(index.producer, top, index.array)
+    if blur is not None:  # filter3x3(pad_edge(final conv))
+        blur, top = blur
+    final = index.conv(top, False)
+    project = final and index.conv(final[0].input[0], False)
+    act2 = project and index.activation(project[0].input[0])
+    dw = act2 and index.conv(act2[0].input[0], True)
+    act1 = dw and index.activation(dw[0].input[0])
+    expand = act1 and index.conv(act1[0].input[0], False)
     if not expand:
         return None
     feature = expand[0].input[0]
-    if producer.get(feature) is None:  # the head must sit on a computed map, not the image
+    if index.producer.get(feature) is None:  # the head must sit on a computed map, not the image
         return None
-    ones = _constant_ones(producer, "qlt", array)
-    return HeadGraphs(detection=_detection_graph(model, feature, with_qlt=not ones),
-                      cells=_cell_graph(expand, act1, dw, act2, project, final, eps,
-                                        blur_weights if blur is not None else None),
-                      feature=feature, kernel=int(dw[1].shape[-1]), qlt_ones=ones, blur=blur is not None)
+    return dict(expand=expand, act1=act1, dw=dw, act2=act2, project=project, final=final, blur=blur, feature=feature)
+
+
+def split_descriptor_head(model) -> HeadGraphs | None:
+    """The detection graph and the cell graph of an ``onnx.ModelProto`` with LAFE's head, or None."""
+    index = _GraphIndex(model)
+    div = index.producer.get("des")
+    if div is None or div.op_type != "Div":
+        return None
+    head = match_head(index, div.input[0])
+    eps = _normalisation_eps(index.producer, div, index.array)
+    if head is None or eps is None:
+        return None
+    ones = _constant_ones(index.producer, "qlt", index.array)
+    return HeadGraphs(detection=_detection_graph(model, head["feature"], with_qlt=not ones),
+                      cells=head_cell_graph(head, eps), feature=head["feature"],
+                      kernel=int(head["dw"][1].shape[-1]), qlt_ones=ones, blur=head["blur"] is not None)
+
+
+def head_cell_graph(head: dict, eps: float | None) -> bytes:
+    """:func:`_cell_graph` of :func:`match_head`'s pieces; ``eps`` None: the raw map's rows (no normalisation,
+    no blend)."""
+    return _cell_graph(head["expand"], head["act1"], head["dw"], head["act2"], head["project"], head["final"], eps,
+                       head["blur"])
 
 
 def _edge_blur(producer, name: str, array):
@@ -183,14 +210,17 @@ def _normalisation_eps(producer, div, array) -> float | None:
     return None
 
 
-def _detection_graph(model, feature: str, with_qlt: bool = True) -> bytes:
-    """The nodes ``det``, ``qlt`` (unless not ``with_qlt``) and ``feature`` depend on, as a model with those
-    outputs."""
+def _detection_graph(model, feature: str | list[str], with_qlt: bool = True, channels_last: bool = False) -> bytes:
+    """The nodes ``det``, ``qlt`` (unless not ``with_qlt``) and ``feature`` (a name or a list of names) depend
+    on, as a model with those outputs; with ``channels_last`` each feature map is returned as ``(B, H, W, C)``
+    (a Transpose, output ``NAME_hwc``: ONNX Runtime writes its blocked layout out channels-last at no extra
+    cost, and the sparse stage then gathers whole rows)."""
     from onnx import TensorProto, helper
 
     g = model.graph
     producer = {o: n for n in g.node for o in n.output}
-    outputs = ["det", "qlt", feature] if with_qlt else ["det", feature]
+    features = [feature] if isinstance(feature, str) else list(feature)
+    outputs = ["det", "qlt", *features] if with_qlt else ["det", *features]
     needed, stack = set(), list(outputs)
     while stack:
         n = producer.get(stack.pop())
@@ -200,6 +230,9 @@ def _detection_graph(model, feature: str, with_qlt: bool = True) -> bytes:
     nodes = [n for n in g.node if id(n) in needed]
     used = {i for n in nodes for i in n.input}
     known = {v.name: v for v in (*g.output, *g.value_info)}
+    if channels_last:
+        nodes = nodes + [helper.make_node("Transpose", [f], [f"{f}_hwc"], perm=[0, 2, 3, 1]) for f in features]
+        outputs = [o if o not in features else f"{o}_hwc" for o in outputs]
     graph = helper.make_graph(nodes, g.name or "astrofeat_detection", list(g.input),
                               [known.get(o) or helper.make_tensor_value_info(o, TensorProto.FLOAT, None)
                                for o in outputs],
@@ -248,12 +281,14 @@ def _fold_constant(producer, name: str, array, limit: int = 32):
         return None
 
 
-def _cell_graph(expand, act1, dw, act2, project, final, eps: float, blur=None) -> bytes:
+def _cell_graph(expand, act1, dw, act2, project, final, eps: float | None, blur=None) -> bytes:
     """feat_cells (U, C) float32, taps (k*k, K) int64 row indices into the U expanded cells (U = the zero
     row outside the map), corners (4, n) int64 rows of the K cells, weights (4, n, 1) float32 -> desc (n, D):
     the head on the K cells (each L2-normalised, as the dense map), blended at the n points, normalised.
     With ``blur (D, 9)``: the head runs on S cells (taps (k*k, S)) and btaps (9, K) int64, rows of those S
     cells, give each of the K cells its 3x3 neighbourhood (edges clamped), filtered before the normalisation.
+    With ``eps`` None the graph stops before the normalisation: no corners, no weights, output ``raw (K, D)``
+    (the stride-4 decoder reads the raw map, extract/onnx_fine.py).
 
     The projection and the final 1x1 conv are two linear maps in a row (no activation between them), so
     they run as one product ``x (W_p W_f) + (b_p W_f + b_f)`` (composed in float64): ~11 % fewer
@@ -269,9 +304,10 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float, blur=None) -
     k = wd.shape[-1]
     w_pf = wp[:, :, 0, 0].T.astype(np.float64) @ wf[:, :, 0, 0].T.astype(np.float64)
     b_pf = bp.astype(np.float64) @ wf[:, :, 0, 0].T.astype(np.float64) + bf
+    raw = eps is None
     inits = [numpy_helper.from_array(np.ascontiguousarray(a, np.float32), n) for a, n in
              ((we[:, :, 0, 0].T, "we"), (be, "be"), (bd, "bd"), (w_pf, "wpf"), (b_pf, "bpf"),
-              (np.zeros((1, e)), "zero_row"), (np.array(eps), "eps"), (np.array(1e-12), "eps_blend"))]
+              (np.zeros((1, e)), "zero_row"), (np.array(1e-12 if raw else eps), "eps"), (np.array(1e-12), "eps_blend"))]
     inits += [numpy_helper.from_array(np.array([1], np.int64), "axis1"),
               numpy_helper.from_array(np.array([0], np.int64), "axis0")]
     nodes = [helper.make_node("Gemm", ["feat_cells", "we", "be"], ["e_lin"])]
@@ -285,6 +321,18 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float, blur=None) -
     if blur is not None:  # the 3x3 filter of the dense graph, on the clamped neighbours: (S, D) -> (K, D)
         acc = _tap_sum("btaps", "q_raw", [blur[:, j] for j in range(9)], "b", nodes, inits)
         nodes.append(helper.make_node("Identity", [acc], ["q"]))
+    btaps = [helper.make_tensor_value_info("btaps", TensorProto.INT64, [9, "keypoint_cells"])] if blur is not None else []
+    if raw:
+        used = {i for n in nodes for i in n.input}
+        graph = helper.make_graph(
+            nodes + [helper.make_node("Identity", ["q"], ["raw"])], "astrofeat_descriptor_cells_raw",
+            [helper.make_tensor_value_info("feat_cells", TensorProto.FLOAT, ["cells", c]),
+             helper.make_tensor_value_info("taps", TensorProto.INT64, [k * k, "head_cells"])] + btaps,
+            [helper.make_tensor_value_info("raw", TensorProto.FLOAT, ["keypoint_cells", wf.shape[0]])],
+            [i for i in inits if i.name in used])
+        proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+        onnx.checker.check_model(proto)
+        return proto.SerializeToString()
     nodes += [helper.make_node("ReduceL2", ["q", "axis1"], ["q_norm"], keepdims=1),
               helper.make_node("Max", ["q_norm", "eps"], ["q_den"]),
               helper.make_node("Div", ["q", "q_den"], ["cell_desc"]),  # (K, D) as the dense map's cells
@@ -300,8 +348,7 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float, blur=None) -
         [helper.make_tensor_value_info("feat_cells", TensorProto.FLOAT, ["cells", c]),
          helper.make_tensor_value_info("taps", TensorProto.INT64, [k * k, "head_cells"]),
          helper.make_tensor_value_info("corners", TensorProto.INT64, [4, "keypoints"]),
-         helper.make_tensor_value_info("weights", TensorProto.FLOAT, [4, "keypoints", 1])]
-        + ([helper.make_tensor_value_info("btaps", TensorProto.INT64, [9, "keypoint_cells"])] if blur is not None else []),
+         helper.make_tensor_value_info("weights", TensorProto.FLOAT, [4, "keypoints", 1])] + btaps,
         [helper.make_tensor_value_info("desc", TensorProto.FLOAT, ["keypoints", wf.shape[0]])], inits)
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     onnx.checker.check_model(proto)
@@ -355,31 +402,33 @@ def head_cells(xy: np.ndarray, stride: int, hs: int, ws: int, kernel: int, blur:
 
     u0, v0, u1, v1, fu, fv = bilinear_cells(xy, stride, hs, ws)
     corner_cells = np.stack([v0 * ws + u0, v0 * ws + u1, v1 * ws + u0, v1 * ws + u1])  # (4, n)
-    mark = np.zeros(hs * ws, bool)
-    mark[corner_cells.ravel()] = True
-    cells = np.flatnonzero(mark)
-    row = np.zeros(hs * ws + 1, np.int64)
-    row[cells] = np.arange(len(cells))
-    corners, btaps = row[corner_cells], None
+    targets, corners = np.unique(corner_cells, return_inverse=True)
+    cells, inputs, taps, btaps = cell_plan(targets, hs, ws, kernel, blur)
+    return cells, inputs, taps, corners.reshape(corner_cells.shape), fu, fv, btaps
+
+
+def cell_plan(targets: np.ndarray, hs: int, ws: int, kernel: int, blur: bool = False) -> tuple[np.ndarray, ...]:
+    """What the cell graph needs to return the head's map at ``targets (K,)``, sorted unique flat cell indices
+    of an ``hs x ws`` map, in that order: ``cells (S,)`` the cells the head runs on (the targets, or with
+    ``blur`` their clamped 3x3 neighbourhoods), ``inputs (U,)`` and ``taps (k*k, S)`` as in :func:`head_cells`,
+    and ``btaps (9, K)`` (with ``blur``, else None)."""
+    cells, btaps = targets, None
     if blur:
-        by, bx = np.divmod(cells, ws)
+        by, bx = np.divmod(targets, ws)
         dy, dx = np.divmod(np.arange(9), 3)
         near = (np.clip(by[None, :] + dy[:, None] - 1, 0, hs - 1) * ws
                 + np.clip(bx[None, :] + dx[:, None] - 1, 0, ws - 1))  # (9, K)
-        mark[:] = False
-        mark[near.ravel()] = True
-        cells = np.flatnonzero(mark)
-        row[cells] = np.arange(len(cells))
-        btaps = row[near]
+        cells, btaps = np.unique(near, return_inverse=True)
+        btaps = btaps.reshape(near.shape)
     cy, cx = np.divmod(cells, ws)
     r = kernel // 2
     dy, dx = np.divmod(np.arange(kernel * kernel), kernel)
-    ny, nx = cy[None, :] + dy[:, None] - r, cx[None, :] + dx[:, None] - r  # (k*k, K)
+    ny, nx = cy[None, :] + dy[:, None] - r, cx[None, :] + dx[:, None] - r  # (k*k, S)
     inside = (ny >= 0) & (ny < hs) & (nx >= 0) & (nx < ws)
     flat = np.where(inside, ny * ws + nx, hs * ws)  # hs*ws: outside the map
-    mark[:] = False
+    mark = np.zeros(hs * ws, bool)
     mark[flat[inside]] = True
     inputs = np.flatnonzero(mark)
     in_row = np.full(hs * ws + 1, len(inputs), np.int64)
     in_row[inputs] = np.arange(len(inputs))
-    return cells, inputs, in_row[flat], corners, fu, fv, btaps
+    return cells, inputs, in_row[flat], btaps

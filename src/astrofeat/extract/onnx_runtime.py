@@ -84,8 +84,9 @@ class OnnxExtractor(DenseExtractor):
     threads: ONNX Runtime ``intra_op_num_threads``; None or 0 = all cores. Does not change the output.
     name:    table name; default the file's stem.
     sparse_head: run LAFE's descriptor head only at the cells the keypoints need
-             (:mod:`astrofeat.extract.onnx_head`; same keypoints, descriptors equal to float32
-             rounding); graphs without that head, and ``False``, run the whole graph.
+             (:mod:`astrofeat.extract.onnx_head`), or the stride-4 decoder's descriptor residual only at
+             the keypoints' pixels (:mod:`astrofeat.extract.onnx_fine`); same keypoints, descriptors
+             equal to float32 rounding; graphs with neither, and ``False``, run the whole graph.
     """
 
     def __init__(self, path: str | Path, config: DetectConfig | None = None, threads: int | None = None,
@@ -111,22 +112,37 @@ class OnnxExtractor(DenseExtractor):
         super().__init__(model=None, config=config, name=name or path.stem, stride=stride,
                          size_multiple=size_multiple, fingerprint=file_sha256(path))
         self.precision = self.metadata.get("precision") or ("int8" if self._has_quantize_nodes() else "fp32")
-        self.head = None
+        self.head = None  # LAFE's stride-8 descriptor head on cells (onnx_head.HeadGraphs)
+        self.fine = None  # or the stride-4 decoder's residual at the keypoints (onnx_fine.FineGraphs)
         self.cell_run_seconds = [0.0, 0.0]  # wall, CPU spent in the cell graph (bench books it to inference)
         if sparse_head and self.stride > 1:
             self._load_head()
 
+    @property
+    def sparse(self) -> bool:
+        """Whether descriptors are computed at the keypoints (:meth:`detection_maps` + :meth:`describe`)
+        instead of sampled from a whole dense map."""
+        return self.head is not None or self.fine is not None
+
     def _load_head(self) -> None:
         import onnx
 
+        from astrofeat.extract.onnx_fine import split_fine_decoder
         from astrofeat.extract.onnx_head import split_descriptor_head
 
-        graphs = split_descriptor_head(onnx.load(str(self.path)))
-        if graphs is None:
-            return
-        self.head = graphs
+        model = onnx.load(str(self.path))
+        graphs = split_descriptor_head(model)
+        if graphs is not None:
+            self.head = graphs
+            self.cell_session = make_session(graphs.cells, self.threads, f"{self.path} (descriptor cells)")
+        else:
+            graphs = split_fine_decoder(model)
+            if graphs is None:
+                return
+            self.fine = graphs
+            if graphs.cells is not None:
+                self.cell_session = make_session(graphs.cells, self.threads, f"{self.path} (descriptor cells)")
         self.detection_session = make_session(graphs.detection, self.threads, f"{self.path} (detection graph)")
-        self.cell_session = make_session(graphs.cells, self.threads, f"{self.path} (descriptor cells)")
 
     def _measure_stride(self) -> int:
         side = 64
@@ -160,22 +176,39 @@ class OnnxExtractor(DenseExtractor):
         return {"des": out["des"][0], "det": out["det"][0, 0], "qlt": out["qlt"][0, 0]}
 
     def detection_maps(self, image: np.ndarray) -> dict[str, np.ndarray]:
-        """``det (H, W)``, ``qlt (H, W)`` and the descriptor head's input ``feat (C, H/s, W/s)`` of one
-        image (needs :attr:`head`)."""
+        """``det (H, W)``, ``qlt (H, W)`` and what :meth:`describe` reads of one image (needs :attr:`sparse`):
+        the descriptor head's input ``feat (C, H/8, W/8)``, or the decoder's ``coarse`` (the stride-8 head's
+        input ``(H/8, W/8, C)`` when that head runs on cells, else ``des_8 (H/8, W/8, D)``) and ``hidden (H/4,
+        W/4, E)`` (channels-last)."""
+        graphs = self.head or self.fine
         x = np.ascontiguousarray(image, np.float32)[None, None]
         out = self.detection_session.run(None, {self.input_name: x})
-        if self.head.qlt_ones:  # LAFE: qlt is ones; a read-only broadcast view, nothing computed or copied
-            det, feat = out
-            return {"det": det[0, 0], "qlt": np.broadcast_to(np.float32(1.0), det.shape[-2:]), "feat": feat[0]}
-        det, qlt, feat = out
-        return {"det": det[0, 0], "qlt": qlt[0, 0], "feat": feat[0]}
+        det = out.pop(0)
+        qlt = (np.broadcast_to(np.float32(1.0), det.shape[-2:]) if graphs.qlt_ones  # LAFE: a read-only view
+               else out.pop(0)[0, 0])
+        maps = {"det": det[0, 0], "qlt": qlt}
+        if self.head is not None:
+            maps["feat"] = out[0][0]
+        else:
+            maps["coarse"], maps["hidden"] = out[0][0], out[1][0]
+        return maps
 
-    def describe(self, feat: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """Descriptors ``(n, D)`` at level pixels ``xy (n, 2)`` from the head input ``feat (C, h, w)``: the
-        head on the cells bilinear sampling reads, blended there as :func:`sample_descriptors` blends the
-        dense map (the cell graph does both, in float32)."""
+    def describe(self, maps: dict[str, np.ndarray], xy: np.ndarray) -> np.ndarray:
+        """Descriptors ``(n, D)`` at level pixels ``xy (n, 2)`` from :meth:`detection_maps`' ``maps``.
+
+        Cell graph: the head on the cells bilinear sampling reads, blended there as :func:`sample_descriptors`
+        blends the dense map (the cell graph does both, in float32). Decoder: :func:`fine_descriptors`."""
+        if self.fine is not None:
+            from astrofeat.extract.onnx_fine import fine_descriptors
+
+            g, coarse, size = self.fine, maps["coarse"], None
+            if g.cells is not None:  # des_8 only at the stride-8 cells the decoder reads, by the cell graph
+                size = coarse.shape[:2]
+                coarse = lambda cells: self._head_rows(maps["coarse"], cells)  # noqa: E731
+            return fine_descriptors(coarse, maps["hidden"], g.weight, g.bias, g.eps, xy, size)
         from astrofeat.extract.onnx_head import head_cells
 
+        feat = maps["feat"]
         c, hs, ws = feat.shape
         if len(xy) == 0:
             return np.zeros((0, self.cell_session.get_outputs()[0].shape[-1]), np.float32)
@@ -193,9 +226,25 @@ class OnnxExtractor(DenseExtractor):
         self.cell_run_seconds[1] += time.process_time() - c0
         return desc
 
+    def _head_rows(self, feat: np.ndarray, targets: np.ndarray) -> np.ndarray:
+        """The stride-8 head's raw rows ``(K, D)`` at sorted flat cells ``targets (K,)`` of the channels-last
+        head input ``feat (h, w, C)`` (the fine decoder's cell graph)."""
+        from astrofeat.extract.onnx_head import cell_plan
+
+        hs, ws, c = feat.shape
+        _, inputs, taps, btaps = cell_plan(targets, hs, ws, self.fine.kernel, self.fine.blur)
+        feeds = {"feat_cells": feat.reshape(hs * ws, c)[inputs], "taps": taps}
+        if btaps is not None:
+            feeds["btaps"] = btaps
+        t, c0 = time.perf_counter(), time.process_time()
+        raw = self.cell_session.run(None, feeds)[0]
+        self.cell_run_seconds[0] += time.perf_counter() - t
+        self.cell_run_seconds[1] += time.process_time() - c0
+        return raw
+
     def extract(self, image: np.ndarray) -> Features:
-        """As :meth:`DenseExtractor.extract`; with :attr:`head`, the descriptor head runs only where needed."""
-        if self.head is None:
+        """As :meth:`DenseExtractor.extract`; when :attr:`sparse`, descriptors are computed only where needed."""
+        if not self.sparse:
             return super().extract(image)
         img = as_float_image(image)
         h, w = img.shape
@@ -203,7 +252,7 @@ class OnnxExtractor(DenseExtractor):
         levels = self.levels(w, h)
         maps = [self.detection_maps(resize_image(img, lv.width, lv.height)) for lv in levels]
         return sparse_from_levels(maps, levels, self.stride, n, self.cfg, (w, h),
-                                  describe=lambda li, xy: self.describe(maps[li]["feat"], xy))
+                                  describe=lambda li, xy: self.describe(maps[li], xy))
 
     def __repr__(self) -> str:
         return f"OnnxExtractor({str(self.path)!r}, threads={self.threads}, precision={self.precision!r})"

@@ -80,17 +80,17 @@ def _extract_timed(ex, img: np.ndarray, job: dict, clock: _Clock):
         return feats
     level = Level(size, size, 1.0, 1.0)
     n = feature_budget(size, size, job["density"])
-    if getattr(ex, "head", None) is None:
+    if not getattr(ex, "sparse", False):
         maps = ex.dense_maps(img)
         clock.tick("inference")
         feats = sparse_from_levels([maps], [level], ex.stride, n, ex.cfg, (size, size))
         clock.tick("sparse")
         return feats
-    maps = ex.detection_maps(img)  # ONNX Runtime with LAFE's descriptor head on the keypoints' cells
+    maps = ex.detection_maps(img)  # ONNX Runtime; LAFE's descriptors computed at the keypoints only
     clock.tick("inference")
     before = tuple(ex.cell_run_seconds)
     feats = sparse_from_levels([maps], [level], ex.stride, n, ex.cfg, (size, size),
-                               describe=lambda li, xy: ex.describe(maps["feat"], xy))
+                               describe=lambda li, xy: ex.describe(maps, xy))
     clock.tick("sparse")
     clock.move(ex.cell_run_seconds[0] - before[0], ex.cell_run_seconds[1] - before[1], "sparse", "inference")
     return feats

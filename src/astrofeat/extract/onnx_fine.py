@@ -1,0 +1,145 @@
+"""LAFE's stride-4 decoder (``model.config.fine``) with its descriptors computed at the keypoints only.
+
+The decoder's descriptor map (:class:`~astrofeat.models.lafe.FineDecoder`) is
+
+    des = normalise( up2(des_8) + W h + b ),   des_8 (D, H/8, W/8), h (E, H/4, W/4), des (D, H/4, W/4)
+
+(``up2``: bilinear, half-pixel centres, edges clamped; ``W (D, E)``, ``b (D,)`` a 1x1 conv). Written densely
+it is the largest tensor of the graph (D = 128 channels at stride 4: twice the detection map's bytes) and
+the 1x1 conv over every stride-4 pixel cost the extractor more than the whole stride-8 network (session
+22: 48.8 against 22.6 ms per 512² image on one core). Bilinear sampling at N keypoints reads at most 4N
+of its pixels, and each of those is a blend of 4 stride-8 pixels of ``des_8`` plus one column of ``W h``;
+so :func:`split_fine_decoder` cuts the graph before the residual (its **detection graph** returns ``det``
+with the decoder's place offsets, ``des_8`` and ``h``, exact sub-graphs of the same nodes, the two maps
+channels-last) and
+:func:`fine_descriptors` computes the residual, the normalisation and the bilinear blend at the keypoints
+in numpy. The result equals the dense graph's sampled descriptors to float32 rounding.
+
+A graph whose ``des`` is not ``normalise(Resize(x) + Conv1x1(y))`` returns None and runs whole. Nothing
+here imports torch.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from astrofeat.extract.detect import bilinear_cells, interpolate_corners
+from astrofeat.extract.onnx_head import (_attrs, _constant_ones, _detection_graph, _GraphIndex, _normalisation_eps,
+                                         head_cell_graph, match_head)
+
+
+@dataclass
+class FineGraphs:
+    """The detection graph and cell graph (serialised ONNX) and the decoder's descriptor residual as arrays."""
+
+    detection: bytes  # image -> det, [qlt,] coarse input, h (B, H/4, W/4, E); maps channels-last
+    coarse: str  # name of what the detection graph returns for ``des_8``: the head's input, or ``des_8`` itself
+    hidden: str  # name of ``h`` (the residual conv's input)
+    weight: np.ndarray  # (D, E) float32
+    bias: np.ndarray  # (D,) float32
+    eps: float  # of the normalisation x / max(||x||, eps)
+    qlt_ones: bool = False
+    cells: bytes | None = None  # the stride-8 head on cells, raw rows (onnx_head: feat_cells, taps[, btaps] -> raw)
+    kernel: int = 0  # the head's depthwise kernel side (with ``cells``)
+    blur: bool = False  # the head's fixed 3x3 filter (with ``cells``)
+
+
+def split_fine_decoder(model) -> FineGraphs | None:
+    """The graphs and residual weights of an ``onnx.ModelProto`` with LAFE's stride-4 decoder, or None.
+
+    When ``des_8`` is LAFE's stride-8 descriptor head (:func:`~astrofeat.extract.onnx_head.match_head`), that
+    head runs on cells too: the detection graph returns its input and a cell graph returns its raw rows at the
+    stride-8 cells the keypoints' stride-4 pixels read (on asteroid frames, much of the map is sky)."""
+    index = _GraphIndex(model)
+    producer, array = index.producer, index.array
+    div = producer.get("des")
+    if div is None or div.op_type != "Div":
+        return None
+    eps = _normalisation_eps(producer, div, array)
+    add = producer.get(div.input[0])
+    if eps is None or add is None or add.op_type != "Add":
+        return None
+    nodes = [producer.get(i) for i in add.input]
+    if any(n is None for n in nodes):
+        return None
+    resize = next((n for n in nodes if n.op_type == "Resize"), None)
+    conv = next((n for n in nodes if n.op_type == "Conv"), None)
+    if resize is None or conv is None:
+        return None
+    ra = _attrs(resize)
+    mode = ra.get("mode", b"nearest")
+    ctm = ra.get("coordinate_transformation_mode", b"half_pixel")
+    mode, ctm = (v.decode() if isinstance(v, bytes) else v for v in (mode, ctm))
+    if mode != "linear" or ctm not in ("half_pixel", "pytorch_half_pixel") or ra.get("antialias", 0):
+        return None
+    ca = _attrs(conv)
+    w = array(conv.input[1])
+    b = array(conv.input[2]) if len(conv.input) > 2 and conv.input[2] else None
+    if w is None or w.ndim != 4 or w.shape[2:] != (1, 1) or ca.get("group", 1) != 1 \
+            or any(ca.get("pads", [0] * 4)) or ca.get("strides", [1, 1]) != [1, 1]:
+        return None
+    coarse, hidden = resize.input[0], conv.input[0]
+    if producer.get(coarse) is None or producer.get(hidden) is None:
+        return None
+    head = match_head(index, coarse)
+    ones = _constant_ones(producer, "qlt", array)
+    bias = np.zeros(w.shape[0], np.float32) if b is None else b.astype(np.float32)
+    first = head["feature"] if head is not None else coarse
+    return FineGraphs(detection=_detection_graph(model, [first, hidden], with_qlt=not ones, channels_last=True),
+                      coarse=first, hidden=hidden, weight=np.ascontiguousarray(w[:, :, 0, 0], np.float32),
+                      bias=bias, eps=float(eps), qlt_ones=ones,
+                      cells=head_cell_graph(head, None) if head is not None else None,
+                      kernel=int(head["dw"][1].shape[-1]) if head is not None else 0,
+                      blur=head is not None and head["blur"] is not None)
+
+
+def upsample_taps(index: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The two stride-8 indices and the weight of the second that a 2x bilinear upsampling (half-pixel
+    centres, clamped; ``F.interpolate(..., align_corners=False)``, ONNX ``Resize`` half_pixel) blends at
+    stride-4 ``index (K,)`` of a map ``size`` long: ``i0, i1 (K,) int64``, ``lam (K,) float32``."""
+    src = np.maximum((index + 0.5) / 2.0 - 0.5, 0.0)
+    i0 = np.minimum(np.floor(src).astype(np.int64), size - 1)
+    return i0, np.minimum(i0 + 1, size - 1), (src - i0).astype(np.float32)
+
+
+def fine_descriptors(coarse, hidden: np.ndarray, weight: np.ndarray, bias: np.ndarray, eps: float,
+                     xy: np.ndarray, coarse_size: tuple[int, int] | None = None) -> np.ndarray:
+    """Descriptors ``(n, D)`` float32 at level pixels ``xy (n, 2)``: the decoder's map ``normalise(up2(coarse)
+    + weight @ hidden + bias)`` on the stride-4 pixels bilinear sampling reads
+    (:func:`~astrofeat.extract.detect.bilinear_cells`), blended there and normalised as
+    :func:`~astrofeat.extract.detect.sample_descriptors` does on the dense map.
+
+    coarse: ``des_8 (H/8, W/8, D)`` before the residual (the filter already applied), or a function of sorted
+    unique flat stride-8 cell indices ``(K,)`` returning their rows ``(K, D)``, with ``coarse_size = (H/8,
+    W/8)``; hidden: ``h (H/4, W/4, E)``. Maps channels-last, so that every gather reads whole rows.
+    """
+    if callable(coarse):
+        (h8, w8), d = coarse_size, weight.shape[0]
+    else:
+        h8, w8, d = coarse.shape
+    h4, w4, e = hidden.shape
+    if (h4, w4) != (2 * h8, 2 * w8) or weight.shape != (d, e):
+        raise ValueError(f"fine_descriptors: des_8 {(h8, w8, d)}, h {hidden.shape} (channels-last) and W "
+                         f"{weight.shape} do not fit a 2x decoder")
+    if len(xy) == 0:
+        return np.zeros((0, d), np.float32)
+    u0, v0, u1, v1, fu, fv = bilinear_cells(xy, 4, h4, w4)
+    corner = np.stack([v0 * w4 + u0, v0 * w4 + u1, v1 * w4 + u0, v1 * w4 + u1])  # (4, n)
+    pixels, rows = np.unique(corner, return_inverse=True)  # the K stride-4 pixels read; each corner's row
+    py, px = np.divmod(pixels, w4)
+    y0, y1, ly = upsample_taps(py, h8)
+    x0, x1, lx = upsample_taps(px, w8)
+    taps = np.stack([y0 * w8 + x0, y0 * w8 + x1, y1 * w8 + x0, y1 * w8 + x1])  # (4, K) stride-8 cells
+    if callable(coarse):
+        cells, at = np.unique(taps, return_inverse=True)
+        c8, taps = coarse(cells), at.reshape(taps.shape)
+    else:
+        c8 = coarse.reshape(h8 * w8, d)
+    ly, lx = ly[:, None], lx[:, None]
+    up = ((1 - ly) * ((1 - lx) * c8[taps[0]] + lx * c8[taps[1]])
+          + ly * ((1 - lx) * c8[taps[2]] + lx * c8[taps[3]]))  # (K, D)
+    q = up + hidden.reshape(h4 * w4, e)[pixels] @ weight.T + bias
+    q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), np.float32(eps))
+    rows = rows.reshape(corner.shape)
+    return interpolate_corners(q[rows[0]], q[rows[1]], q[rows[2]], q[rows[3]], fu, fv)
