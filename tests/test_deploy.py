@@ -534,15 +534,12 @@ def test_fast_stem_lafe_exports_and_runs_its_head_on_cells(tmp_path: Path, overr
 
 
 @pytest.mark.parametrize("overrides", [["stem=s4dw", "fine=true"],
-                                       ["stem=s4dw", "fine=true", "desc_blur=0.125", "input_norm=lit_mean"],
-                                       ["stem=s4dw", "fine=true", "desc_se=true"]])
+                                       ["stem=s4dw", "fine=true", "desc_blur=0.125", "input_norm=lit_mean"]])
 def test_fine_lafe_exports_with_its_stride4_descriptors(tmp_path: Path, overrides: list) -> None:
     """LAFE with the stride-4 decoder (model.config.fine; alone and with the shipped network's filter and input
-    normalisation; with squeeze-excitation in the stride-8 head, which the cell graph does not take): the graph
-    declares stride 4, its whole graph's maps are torch's, and the extractor cuts the graph before the decoder's
-    descriptor residual (onnx_fine) and computes it at the keypoints only (the stride-8 head on the cells it
-    reads, or densely), with the whole graph's keypoints and descriptors (float32 rounding), on one scale and on
-    a pyramid."""
+    normalisation): the graph declares stride 4, its whole graph's maps are torch's, and the extractor cuts the
+    graph before the decoder's descriptor residual (onnx_fine) and computes it at the keypoints only, with the
+    whole graph's keypoints and descriptors (float32 rounding), on one scale and on a pyramid."""
     torch.manual_seed(2)
     model = build("lafe", overrides=overrides).eval()
     with torch.no_grad():
@@ -555,16 +552,14 @@ def test_fine_lafe_exports_with_its_stride4_descriptors(tmp_path: Path, override
     whole = OnnxExtractor(tmp_path / "fine.onnx", SINGLE, threads=1, sparse_head=False)
     assert oex.head is None and oex.fine is not None and oex.stride == 4 and not whole.sparse
     assert oex.fine.weight.shape == (model.config.descriptor_dim, model.config.fine_width)
-    assert (oex.fine.cells is None) == model.config.desc_se and oex.fine.blur == bool(model.config.desc_blur)
     tex = DenseExtractor(model, SINGLE)
     x = resize_image(_image(96, 128, seed=5), 128, 96)
     a, b = tex.dense_maps(x), whole.dense_maps(x)
     assert b["des"].shape[-2:] == (24, 32)
     for k in ("des", "det"):
         assert float(np.abs(a[k].reshape(b[k].shape) - b[k]).max()) < 1e-4, k
-    maps = oex.detection_maps(x)  # det with the place offsets, des_8 (or the head's input), the decoder's h
-    width = model.config.descriptor_dim if model.config.desc_se else model.backbone.out_channels
-    assert maps["coarse"].shape == (12, 16, width)  # channels-last
+    maps = oex.detection_maps(x)  # det with the place offsets, des_8 before the residual, the decoder's h
+    assert maps["coarse"].shape == (12, 16, model.config.descriptor_dim)  # channels-last
     assert maps["hidden"].shape == (24, 32, model.config.fine_width)
     np.testing.assert_allclose(maps["det"], b["det"], atol=1e-6, rtol=0)
     img = _image(200, 184, seed=6)

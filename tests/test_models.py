@@ -213,15 +213,31 @@ def test_macs_counted() -> None:
     assert 0.5e9 < count_macs(build("lafe")) < 2e9
 
 
+def trained_stride8_lafe():
+    """The shipped LAFE's trained weights without its stride-4 decoder (``fine``), if it has one: a stride-8 LAFE
+    whose descriptors are not nearly constant, as a random network's are."""
+    from dataclasses import replace
+
+    from astrofeat.models.registry import build, load
+
+    shipped = load("lafe").eval()
+    if not shipped.config.fine:
+        return shipped
+    net = build("lafe", replace(shipped.config, fine=False)).eval()
+    unexpected = net.load_state_dict(shipped.state_dict(), strict=False).unexpected_keys
+    assert unexpected and all(k.startswith("fine.") for k in unexpected)
+    return net
+
+
 def test_lafe_descriptor_context_starts_switched_off():
     """desc_context: a LAFE without it starts it unchanged (only context.* missing, LAFE.new_modules); once its
     BN scale is non-zero it changes the descriptors, not the detections, at odd stride-8 sizes too."""
     from dataclasses import replace
 
-    from astrofeat.models.registry import build, load
+    from astrofeat.models.registry import build
 
     torch.manual_seed(0)
-    base = load("lafe").eval()  # trained weights: a random network's descriptors are nearly constant
+    base = trained_stride8_lafe()
     net = build("lafe", replace(base.config, desc_context=True)).eval()
     missing = net.load_state_dict(base.state_dict(), strict=False).missing_keys
     assert missing and all(k.startswith("context.") for k in missing) and net.new_modules() == ("context.",)
@@ -240,10 +256,10 @@ def test_lafe_fine_decoder_starts_as_the_upsampled_stride8_lafe() -> None:
     zero-initialised convs, once set, change both the descriptors and the places in the 4x4 cells."""
     from dataclasses import replace
 
-    from astrofeat.models.registry import build, load
+    from astrofeat.models.registry import build
 
     torch.manual_seed(0)
-    base = load("lafe").eval()
+    base = trained_stride8_lafe()
     net = build("lafe", replace(base.config, fine=True)).eval()
     missing = net.load_state_dict(base.state_dict(), strict=False).missing_keys
     assert missing and all(k.startswith("fine.") for k in missing) and net.new_modules() == ("fine.",)

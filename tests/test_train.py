@@ -817,6 +817,12 @@ def test_head_transfer_prunes_the_descriptor_head_and_learns_the_old_descriptors
     assert again.config.desc_expansion == 3
     # --unblur: a filtered source's head folded into one without the filter, at the source's own expansion
     trained = load("lafe")  # trained: a random network's descriptors are nearly one constant vector
+    if trained.config.fine:  # the stride-4 decoder's residual sits on the head's raw map: not transferable
+        with pytest.raises(ValueError, match="stride-4 decoder"):
+            head_transfer_model(trained.eval(), 3, crops, unblur=True)
+        state = {k: v for k, v in trained.state_dict().items() if not k.startswith("fine.")}
+        trained = build("lafe", replace(trained.config, fine=False))
+        trained.load_state_dict(state)
     shipped = build("lafe", replace(trained.config, desc_blur=0.0)).eval()  # the same weights without a filter
     shipped.load_state_dict(trained.state_dict())
     blurred = build("lafe", replace(trained.config, desc_blur=0.125)).eval()

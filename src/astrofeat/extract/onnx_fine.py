@@ -25,32 +25,28 @@ from dataclasses import dataclass
 import numpy as np
 
 from astrofeat.extract.detect import bilinear_cells, interpolate_corners
-from astrofeat.extract.onnx_head import (_attrs, _constant_ones, _detection_graph, _GraphIndex, _normalisation_eps,
-                                         head_cell_graph, match_head)
+from astrofeat.extract.onnx_head import _attrs, _constant_ones, _detection_graph, _GraphIndex, _normalisation_eps
 
 
 @dataclass
 class FineGraphs:
-    """The detection graph and cell graph (serialised ONNX) and the decoder's descriptor residual as arrays."""
+    """The detection graph (serialised ONNX) and the decoder's descriptor residual as arrays."""
 
-    detection: bytes  # image -> det, [qlt,] coarse input, h (B, H/4, W/4, E); maps channels-last
-    coarse: str  # name of what the detection graph returns for ``des_8``: the head's input, or ``des_8`` itself
+    detection: bytes  # image -> det, [qlt,] des_8 (B, H/8, W/8, D), h (B, H/4, W/4, E): channels-last
+    coarse: str  # name of ``des_8`` (the Resize's input) in the detection graph
     hidden: str  # name of ``h`` (the residual conv's input)
     weight: np.ndarray  # (D, E) float32
     bias: np.ndarray  # (D,) float32
     eps: float  # of the normalisation x / max(||x||, eps)
     qlt_ones: bool = False
-    cells: bytes | None = None  # the stride-8 head on cells, raw rows (onnx_head: feat_cells, taps[, btaps] -> raw)
-    kernel: int = 0  # the head's depthwise kernel side (with ``cells``)
-    blur: bool = False  # the head's fixed 3x3 filter (with ``cells``)
 
 
 def split_fine_decoder(model) -> FineGraphs | None:
-    """The graphs and residual weights of an ``onnx.ModelProto`` with LAFE's stride-4 decoder, or None.
+    """The detection graph and residual weights of an ``onnx.ModelProto`` with LAFE's stride-4 decoder, or None.
 
-    When ``des_8`` is LAFE's stride-8 descriptor head (:func:`~astrofeat.extract.onnx_head.match_head`), that
-    head runs on cells too: the detection graph returns its input and a cell graph returns its raw rows at the
-    stride-8 cells the keypoints' stride-4 pixels read (on asteroid frames, much of the map is sky)."""
+    The stride-8 descriptor head stays in the detection graph, dense: run on the cells the keypoints' stride-4
+    pixels read (onnx_head's cell graph, raw rows) it measured 14.3 against 13.1 ms per 512² Moon tile and the
+    same on asteroid frames (session 23), as the 3x3 filter and the decoder's 2x2 reads reach most cells."""
     index = _GraphIndex(model)
     producer, array = index.producer, index.array
     div = producer.get("des")
@@ -82,16 +78,11 @@ def split_fine_decoder(model) -> FineGraphs | None:
     coarse, hidden = resize.input[0], conv.input[0]
     if producer.get(coarse) is None or producer.get(hidden) is None:
         return None
-    head = match_head(index, coarse)
     ones = _constant_ones(producer, "qlt", array)
     bias = np.zeros(w.shape[0], np.float32) if b is None else b.astype(np.float32)
-    first = head["feature"] if head is not None else coarse
-    return FineGraphs(detection=_detection_graph(model, [first, hidden], with_qlt=not ones, channels_last=True),
-                      coarse=first, hidden=hidden, weight=np.ascontiguousarray(w[:, :, 0, 0], np.float32),
-                      bias=bias, eps=float(eps), qlt_ones=ones,
-                      cells=head_cell_graph(head, None) if head is not None else None,
-                      kernel=int(head["dw"][1].shape[-1]) if head is not None else 0,
-                      blur=head is not None and head["blur"] is not None)
+    return FineGraphs(detection=_detection_graph(model, [coarse, hidden], with_qlt=not ones, channels_last=True),
+                      coarse=coarse, hidden=hidden, weight=np.ascontiguousarray(w[:, :, 0, 0], np.float32),
+                      bias=bias, eps=float(eps), qlt_ones=ones)
 
 
 def upsample_taps(index: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -103,24 +94,20 @@ def upsample_taps(index: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray,
     return i0, np.minimum(i0 + 1, size - 1), (src - i0).astype(np.float32)
 
 
-def fine_descriptors(coarse, hidden: np.ndarray, weight: np.ndarray, bias: np.ndarray, eps: float,
-                     xy: np.ndarray, coarse_size: tuple[int, int] | None = None) -> np.ndarray:
+def fine_descriptors(coarse: np.ndarray, hidden: np.ndarray, weight: np.ndarray, bias: np.ndarray, eps: float,
+                     xy: np.ndarray) -> np.ndarray:
     """Descriptors ``(n, D)`` float32 at level pixels ``xy (n, 2)``: the decoder's map ``normalise(up2(coarse)
     + weight @ hidden + bias)`` on the stride-4 pixels bilinear sampling reads
     (:func:`~astrofeat.extract.detect.bilinear_cells`), blended there and normalised as
     :func:`~astrofeat.extract.detect.sample_descriptors` does on the dense map.
 
-    coarse: ``des_8 (H/8, W/8, D)`` before the residual (the filter already applied), or a function of sorted
-    unique flat stride-8 cell indices ``(K,)`` returning their rows ``(K, D)``, with ``coarse_size = (H/8,
-    W/8)``; hidden: ``h (H/4, W/4, E)``. Maps channels-last, so that every gather reads whole rows.
+    coarse: ``des_8 (H/8, W/8, D)`` before the residual (the filter already applied); hidden: ``h (H/4, W/4, E)``;
+    both channels-last, so that every gather reads whole rows.
     """
-    if callable(coarse):
-        (h8, w8), d = coarse_size, weight.shape[0]
-    else:
-        h8, w8, d = coarse.shape
+    h8, w8, d = coarse.shape
     h4, w4, e = hidden.shape
     if (h4, w4) != (2 * h8, 2 * w8) or weight.shape != (d, e):
-        raise ValueError(f"fine_descriptors: des_8 {(h8, w8, d)}, h {hidden.shape} (channels-last) and W "
+        raise ValueError(f"fine_descriptors: des_8 {coarse.shape}, h {hidden.shape} (channels-last) and W "
                          f"{weight.shape} do not fit a 2x decoder")
     if len(xy) == 0:
         return np.zeros((0, d), np.float32)
@@ -130,15 +117,10 @@ def fine_descriptors(coarse, hidden: np.ndarray, weight: np.ndarray, bias: np.nd
     py, px = np.divmod(pixels, w4)
     y0, y1, ly = upsample_taps(py, h8)
     x0, x1, lx = upsample_taps(px, w8)
-    taps = np.stack([y0 * w8 + x0, y0 * w8 + x1, y1 * w8 + x0, y1 * w8 + x1])  # (4, K) stride-8 cells
-    if callable(coarse):
-        cells, at = np.unique(taps, return_inverse=True)
-        c8, taps = coarse(cells), at.reshape(taps.shape)
-    else:
-        c8 = coarse.reshape(h8 * w8, d)
     ly, lx = ly[:, None], lx[:, None]
-    up = ((1 - ly) * ((1 - lx) * c8[taps[0]] + lx * c8[taps[1]])
-          + ly * ((1 - lx) * c8[taps[2]] + lx * c8[taps[3]]))  # (K, D)
+    c8 = coarse.reshape(h8 * w8, d)
+    up = ((1 - ly) * ((1 - lx) * c8[y0 * w8 + x0] + lx * c8[y0 * w8 + x1])
+          + ly * ((1 - lx) * c8[y1 * w8 + x0] + lx * c8[y1 * w8 + x1]))  # (K, D)
     q = up + hidden.reshape(h4 * w4, e)[pixels] @ weight.T + bias
     q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), np.float32(eps))
     rows = rows.reshape(corner.shape)

@@ -134,16 +134,11 @@ def split_descriptor_head(model) -> HeadGraphs | None:
     if head is None or eps is None:
         return None
     ones = _constant_ones(index.producer, "qlt", index.array)
-    return HeadGraphs(detection=_detection_graph(model, head["feature"], with_qlt=not ones),
-                      cells=head_cell_graph(head, eps), feature=head["feature"],
-                      kernel=int(head["dw"][1].shape[-1]), qlt_ones=ones, blur=head["blur"] is not None)
-
-
-def head_cell_graph(head: dict, eps: float | None) -> bytes:
-    """:func:`_cell_graph` of :func:`match_head`'s pieces; ``eps`` None: the raw map's rows (no normalisation,
-    no blend)."""
-    return _cell_graph(head["expand"], head["act1"], head["dw"], head["act2"], head["project"], head["final"], eps,
-                       head["blur"])
+    cells = _cell_graph(head["expand"], head["act1"], head["dw"], head["act2"], head["project"], head["final"], eps,
+                        head["blur"])
+    return HeadGraphs(detection=_detection_graph(model, head["feature"], with_qlt=not ones), cells=cells,
+                      feature=head["feature"], kernel=int(head["dw"][1].shape[-1]), qlt_ones=ones,
+                      blur=head["blur"] is not None)
 
 
 def _edge_blur(producer, name: str, array):
@@ -281,14 +276,12 @@ def _fold_constant(producer, name: str, array, limit: int = 32):
         return None
 
 
-def _cell_graph(expand, act1, dw, act2, project, final, eps: float | None, blur=None) -> bytes:
+def _cell_graph(expand, act1, dw, act2, project, final, eps: float, blur=None) -> bytes:
     """feat_cells (U, C) float32, taps (k*k, K) int64 row indices into the U expanded cells (U = the zero
     row outside the map), corners (4, n) int64 rows of the K cells, weights (4, n, 1) float32 -> desc (n, D):
     the head on the K cells (each L2-normalised, as the dense map), blended at the n points, normalised.
     With ``blur (D, 9)``: the head runs on S cells (taps (k*k, S)) and btaps (9, K) int64, rows of those S
     cells, give each of the K cells its 3x3 neighbourhood (edges clamped), filtered before the normalisation.
-    With ``eps`` None the graph stops before the normalisation: no corners, no weights, output ``raw (K, D)``
-    (the stride-4 decoder reads the raw map, extract/onnx_fine.py).
 
     The projection and the final 1x1 conv are two linear maps in a row (no activation between them), so
     they run as one product ``x (W_p W_f) + (b_p W_f + b_f)`` (composed in float64): ~11 % fewer
@@ -304,10 +297,9 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float | None, blur=
     k = wd.shape[-1]
     w_pf = wp[:, :, 0, 0].T.astype(np.float64) @ wf[:, :, 0, 0].T.astype(np.float64)
     b_pf = bp.astype(np.float64) @ wf[:, :, 0, 0].T.astype(np.float64) + bf
-    raw = eps is None
     inits = [numpy_helper.from_array(np.ascontiguousarray(a, np.float32), n) for a, n in
              ((we[:, :, 0, 0].T, "we"), (be, "be"), (bd, "bd"), (w_pf, "wpf"), (b_pf, "bpf"),
-              (np.zeros((1, e)), "zero_row"), (np.array(1e-12 if raw else eps), "eps"), (np.array(1e-12), "eps_blend"))]
+              (np.zeros((1, e)), "zero_row"), (np.array(eps), "eps"), (np.array(1e-12), "eps_blend"))]
     inits += [numpy_helper.from_array(np.array([1], np.int64), "axis1"),
               numpy_helper.from_array(np.array([0], np.int64), "axis0")]
     nodes = [helper.make_node("Gemm", ["feat_cells", "we", "be"], ["e_lin"])]
@@ -322,17 +314,6 @@ def _cell_graph(expand, act1, dw, act2, project, final, eps: float | None, blur=
         acc = _tap_sum("btaps", "q_raw", [blur[:, j] for j in range(9)], "b", nodes, inits)
         nodes.append(helper.make_node("Identity", [acc], ["q"]))
     btaps = [helper.make_tensor_value_info("btaps", TensorProto.INT64, [9, "keypoint_cells"])] if blur is not None else []
-    if raw:
-        used = {i for n in nodes for i in n.input}
-        graph = helper.make_graph(
-            nodes + [helper.make_node("Identity", ["q"], ["raw"])], "astrofeat_descriptor_cells_raw",
-            [helper.make_tensor_value_info("feat_cells", TensorProto.FLOAT, ["cells", c]),
-             helper.make_tensor_value_info("taps", TensorProto.INT64, [k * k, "head_cells"])] + btaps,
-            [helper.make_tensor_value_info("raw", TensorProto.FLOAT, ["keypoint_cells", wf.shape[0]])],
-            [i for i in inits if i.name in used])
-        proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
-        onnx.checker.check_model(proto)
-        return proto.SerializeToString()
     nodes += [helper.make_node("ReduceL2", ["q", "axis1"], ["q_norm"], keepdims=1),
               helper.make_node("Max", ["q_norm", "eps"], ["q_den"]),
               helper.make_node("Div", ["q", "q_den"], ["cell_desc"]),  # (K, D) as the dense map's cells

@@ -140,8 +140,6 @@ class OnnxExtractor(DenseExtractor):
             if graphs is None:
                 return
             self.fine = graphs
-            if graphs.cells is not None:
-                self.cell_session = make_session(graphs.cells, self.threads, f"{self.path} (descriptor cells)")
         self.detection_session = make_session(graphs.detection, self.threads, f"{self.path} (detection graph)")
 
     def _measure_stride(self) -> int:
@@ -177,9 +175,8 @@ class OnnxExtractor(DenseExtractor):
 
     def detection_maps(self, image: np.ndarray) -> dict[str, np.ndarray]:
         """``det (H, W)``, ``qlt (H, W)`` and what :meth:`describe` reads of one image (needs :attr:`sparse`):
-        the descriptor head's input ``feat (C, H/8, W/8)``, or the decoder's ``coarse`` (the stride-8 head's
-        input ``(H/8, W/8, C)`` when that head runs on cells, else ``des_8 (H/8, W/8, D)``) and ``hidden (H/4,
-        W/4, E)`` (channels-last)."""
+        the descriptor head's input ``feat (C, H/8, W/8)``, or the decoder's ``coarse (H/8, W/8, D)`` and
+        ``hidden (H/4, W/4, E)`` (channels-last)."""
         graphs = self.head or self.fine
         x = np.ascontiguousarray(image, np.float32)[None, None]
         out = self.detection_session.run(None, {self.input_name: x})
@@ -201,11 +198,8 @@ class OnnxExtractor(DenseExtractor):
         if self.fine is not None:
             from astrofeat.extract.onnx_fine import fine_descriptors
 
-            g, coarse, size = self.fine, maps["coarse"], None
-            if g.cells is not None:  # des_8 only at the stride-8 cells the decoder reads, by the cell graph
-                size = coarse.shape[:2]
-                coarse = lambda cells: self._head_rows(maps["coarse"], cells)  # noqa: E731
-            return fine_descriptors(coarse, maps["hidden"], g.weight, g.bias, g.eps, xy, size)
+            g = self.fine
+            return fine_descriptors(maps["coarse"], maps["hidden"], g.weight, g.bias, g.eps, xy)
         from astrofeat.extract.onnx_head import head_cells
 
         feat = maps["feat"]
@@ -225,22 +219,6 @@ class OnnxExtractor(DenseExtractor):
         self.cell_run_seconds[0] += time.perf_counter() - t
         self.cell_run_seconds[1] += time.process_time() - c0
         return desc
-
-    def _head_rows(self, feat: np.ndarray, targets: np.ndarray) -> np.ndarray:
-        """The stride-8 head's raw rows ``(K, D)`` at sorted flat cells ``targets (K,)`` of the channels-last
-        head input ``feat (h, w, C)`` (the fine decoder's cell graph)."""
-        from astrofeat.extract.onnx_head import cell_plan
-
-        hs, ws, c = feat.shape
-        _, inputs, taps, btaps = cell_plan(targets, hs, ws, self.fine.kernel, self.fine.blur)
-        feeds = {"feat_cells": feat.reshape(hs * ws, c)[inputs], "taps": taps}
-        if btaps is not None:
-            feeds["btaps"] = btaps
-        t, c0 = time.perf_counter(), time.process_time()
-        raw = self.cell_session.run(None, feeds)[0]
-        self.cell_run_seconds[0] += time.perf_counter() - t
-        self.cell_run_seconds[1] += time.process_time() - c0
-        return raw
 
     def extract(self, image: np.ndarray) -> Features:
         """As :meth:`DenseExtractor.extract`; when :attr:`sparse`, descriptors are computed only where needed."""

@@ -71,6 +71,10 @@ def head_transfer_model(source, expansion: int, images: torch.Tensor, unblur: bo
     if cfg.desc_se:
         raise ValueError("head-transfer: the source's descriptor head has squeeze-excitation; pruning it is not "
                          "supported")
+    if getattr(cfg, "fine", False):
+        raise ValueError("head-transfer: the source has the stride-4 decoder (model.config.fine), which adds its "
+                         "residual to the head's raw map: a head fitted to the normalised stride-8 descriptors "
+                         "would change that sum; transfer a stride-8 LAFE")
     if unblur and not getattr(cfg, "desc_blur", 0.0):
         raise ValueError("head-transfer --unblur: the source has no descriptor filter (model.config.desc_blur)")
     top = cfg.desc_expansion if unblur else cfg.desc_expansion - 1
