@@ -11,9 +11,8 @@ the 1x1 conv over every stride-4 pixel cost the extractor more than the whole st
 of its pixels, and each of those is a blend of 4 stride-8 pixels of ``des_8`` plus one column of ``W h``;
 so :func:`split_fine_decoder` cuts the graph before the residual (its **detection graph** returns ``det``
 with the decoder's place offsets, ``des_8`` and ``h``, exact sub-graphs of the same nodes, the two maps
-channels-last) and
-:func:`fine_descriptors` computes the residual, the normalisation and the bilinear blend at the keypoints
-in numpy. The result equals the dense graph's sampled descriptors to float32 rounding.
+channels-last) and :func:`fine_descriptors` computes the residual, the normalisation and the bilinear blend
+at the keypoints in numpy. The result equals the dense graph's sampled descriptors to float32 rounding.
 
 A graph whose ``des`` is not ``normalise(Resize(x) + Conv1x1(y))`` returns None and runs whole. Nothing
 here imports torch.
