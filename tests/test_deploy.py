@@ -563,7 +563,15 @@ def test_fine_lafe_exports_with_its_stride4_descriptors(tmp_path: Path, override
     assert maps["hidden"].shape == (24, 32, model.config.fine_width)
     np.testing.assert_allclose(maps["det"], b["det"], atol=1e-6, rtol=0)
     img = _image(200, 184, seed=6)
+    assert tex.sparse  # the torch path computes the residual at the keypoints too (LAFE.forward(sparse=True))
     assert_same_features(tex.extract(img), oex.extract(img))
+    from astrofeat.extract.detect import Level, feature_budget, sparse_from_levels
+
+    lv = Level(128, 96, 1.0, 1.0)  # the torch path's sparse features are its dense map's, sampled
+    dense = sparse_from_levels([tex.dense_maps(x)], [lv], 4, feature_budget(128, 96, SINGLE.density), SINGLE, (128, 96))
+    sparse = tex.extract(x)
+    np.testing.assert_array_equal(sparse.keypoints, dense.keypoints)
+    assert float(np.abs(sparse.descriptors - dense.descriptors).max()) < 1e-5
     for cfg in (SINGLE, DetectConfig(pyramid=True, min_size=64, detection_threshold=0.0)):
         fa = OnnxExtractor(tmp_path / "fine.onnx", cfg, threads=1).extract(img)
         fb = OnnxExtractor(tmp_path / "fine.onnx", cfg, threads=1, sparse_head=False).extract(img)
@@ -573,12 +581,12 @@ def test_fine_lafe_exports_with_its_stride4_descriptors(tmp_path: Path, override
 
 
 def test_fine_descriptors_at_the_map_edges_equal_the_dense_map() -> None:
-    """onnx_fine.fine_descriptors against the dense decoder map written out in numpy (torch's 2x bilinear
+    """extract.fine.fine_descriptors against the dense decoder map written out in numpy (torch's 2x bilinear
     upsampling, the residual, the normalisation, sample_descriptors) at points on every edge and corner."""
     import torch.nn.functional as F
 
     from astrofeat.extract.detect import sample_descriptors
-    from astrofeat.extract.onnx_fine import fine_descriptors
+    from astrofeat.extract.fine import fine_descriptors
 
     rng = np.random.default_rng(3)
     coarse = rng.normal(size=(6, 5, 7)).astype(np.float32)

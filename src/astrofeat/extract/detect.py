@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, is_dataclass
 import numpy as np
 
 from astrofeat.extract.config import DetectConfig
+from astrofeat.extract.sampling import bilinear_cells, interpolate_corners, sample_descriptors  # noqa: F401 (re-exported)
 from astrofeat.features import Features, as_float_image
 
 
@@ -192,48 +193,6 @@ def nms_candidates(det: np.ndarray, qlt: np.ndarray, threshold: float = 0.5, bor
     return np.stack([xs[order], ys[order]], axis=1), scores[order].astype(np.float32)
 
 
-def bilinear_cells(xy: np.ndarray, stride: int, hs: int, ws: int) -> tuple[np.ndarray, ...]:
-    """The four cells and weights of bilinear sampling at level pixels ``xy (n, 2)`` on an ``hs x ws``
-    stride-``stride`` map: ``u0, v0, u1, v1 (n,) int64`` and ``fu, fv (n,) float64`` (weight of u1, v1).
-
-    Pixel-centre convention: cell k of a stride-s map covers pixels s*k .. s*k + s - 1, so its centre
-    is at pixel s*k + (s - 1)/2 and pixel x sits at map coordinate (x + 0.5)/s - 0.5, clamped to the map.
-    """
-    xy = np.asarray(xy, np.float64).reshape(-1, 2)
-    u = np.clip((xy[:, 0] + 0.5) / stride - 0.5, 0, ws - 1)
-    v = np.clip((xy[:, 1] + 0.5) / stride - 0.5, 0, hs - 1)
-    u0 = np.minimum(np.floor(u).astype(np.int64), max(ws - 2, 0))
-    v0 = np.minimum(np.floor(v).astype(np.int64), max(hs - 2, 0))
-    u1, v1 = np.minimum(u0 + 1, ws - 1), np.minimum(v0 + 1, hs - 1)
-    return u0, v0, u1, v1, u - u0, v - v0
-
-
-def sample_descriptors(des: np.ndarray, xy: np.ndarray, stride: int) -> np.ndarray:
-    """Descriptors at level pixels ``xy (n, 2)`` sampled bilinearly (:func:`bilinear_cells`) from
-    ``des (D, H/s, W/s)``, L2-normalised rows ``(n, D)`` float32."""
-    des = np.asarray(des, np.float32)
-    if des.ndim != 3:
-        raise ValueError(f"sample_descriptors: des must be (D, h, w), got {des.shape}")
-    d, hs, ws = des.shape
-    if np.size(xy) == 0:
-        return np.zeros((0, d), np.float32)
-    u0, v0, u1, v1, fu, fv = bilinear_cells(xy, stride, hs, ws)
-    # one gather per corner from the (D, h*w) map: every row is contiguous, so each gather stays in cache
-    cells = des.reshape(d, hs * ws)
-    return interpolate_corners(*(cells.take(i, axis=1).T for i in (v0 * ws + u0, v0 * ws + u1, v1 * ws + u0,
-                                                                    v1 * ws + u1)), fu, fv)
-
-
-def interpolate_corners(d00: np.ndarray, d01: np.ndarray, d10: np.ndarray, d11: np.ndarray, fu: np.ndarray,
-                        fv: np.ndarray) -> np.ndarray:
-    """Bilinear blend of the corner descriptors ``(n, D)`` (d01 is at u1, d10 at v1) with weights ``fu, fv
-    (n,)``, L2-normalised rows ``(n, D)`` float32."""
-    fu, fv = fu[:, None], fv[:, None]
-    out = np.ascontiguousarray((1 - fu) * (1 - fv) * d00 + fu * (1 - fv) * d01 + (1 - fu) * fv * d10 + fu * fv * d11)
-    norm = np.linalg.norm(out, axis=1, keepdims=True)
-    return (out / np.maximum(norm, 1e-12)).astype(np.float32)
-
-
 def _check_maps(maps: dict, level: Level, stride: int, need_des: bool = True
                 ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
     missing = ({"des", "det", "qlt"} if need_des else {"det", "qlt"}) - set(maps)
@@ -345,25 +304,62 @@ class DenseExtractor:
         ``des (D, H/s, W/s)``, ``det (H, W)``, ``qlt (H, W)`` as numpy arrays."""
         import torch
 
-        try:
-            device = next(self.model.parameters()).device
-        except StopIteration:
-            device = torch.device("cpu")
         with torch.inference_mode():
-            out = self.model(torch.from_numpy(np.ascontiguousarray(image, np.float32))[None, None].to(device))
+            out = self.model(torch.from_numpy(np.ascontiguousarray(image, np.float32))[None, None].to(self._device()))
         return {k: out[k][0].float().cpu().numpy() for k in ("des", "det", "qlt")}
+
+    @property
+    def sparse(self) -> bool:
+        """Whether descriptors are computed at the keypoints (:meth:`detection_maps` + :meth:`describe`) instead
+        of sampled from a dense map: LAFE's stride-4 decoder (extract/fine.py)."""
+        return getattr(self.model, "fine", None) is not None
+
+    def detection_maps(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        """``det (H, W)``, ``qlt (H, W)`` and what :meth:`describe` reads (needs :attr:`sparse`): the decoder's
+        ``coarse (H/8, W/8, D)`` and ``hidden (H/4, W/4, E)``, channels-last."""
+        import torch
+
+        x = torch.from_numpy(np.ascontiguousarray(image, np.float32))[None, None]
+        with torch.inference_mode():
+            out = self.model(x.to(self._device()), sparse=True)
+        maps = {k: out[k][0, 0].float().cpu().numpy() for k in ("det", "qlt")}
+        for k in ("coarse", "hidden"):
+            maps[k] = np.ascontiguousarray(out[k][0].float().permute(1, 2, 0).cpu().numpy())
+        return maps
+
+    def describe(self, maps: dict[str, np.ndarray], xy: np.ndarray) -> np.ndarray:
+        """Descriptors ``(n, D)`` at level pixels ``xy (n, 2)`` from :meth:`detection_maps`' ``maps``."""
+        from astrofeat.extract.fine import fine_descriptors
+
+        conv = self.model.fine.descriptor
+        weight = conv.weight.detach().float().cpu().numpy()[:, :, 0, 0]
+        return fine_descriptors(maps["coarse"], maps["hidden"], weight, conv.bias.detach().float().cpu().numpy(),
+                                1e-12, xy)  # F.normalize's eps, as the dense map's
+
+    def _device(self):
+        import torch
+
+        try:
+            return next(self.model.parameters()).device
+        except StopIteration:
+            return torch.device("cpu")
 
     def levels(self, width: int, height: int) -> list[Level]:
         return pyramid_levels(width, height, self.cfg, self.size_multiple)
 
     def extract(self, image: np.ndarray) -> Features:
-        """Features of an (H, W) grayscale image: top N = round(0.001 h w) over all pyramid levels."""
+        """Features of an (H, W) grayscale image: top N = round(0.001 h w) over all pyramid levels; when
+        :attr:`sparse`, the descriptors are computed at the chosen keypoints only."""
         img = as_float_image(image)
         h, w = img.shape
         n = feature_budget(w, h, self.cfg.density, self.cfg.max_features)
         levels = self.levels(w, h)
-        maps = [self.dense_maps(resize_image(img, lv.width, lv.height)) for lv in levels]
-        return sparse_from_levels(maps, levels, self.stride, n, self.cfg, (w, h))
+        if not self.sparse:
+            maps = [self.dense_maps(resize_image(img, lv.width, lv.height)) for lv in levels]
+            return sparse_from_levels(maps, levels, self.stride, n, self.cfg, (w, h))
+        maps = [self.detection_maps(resize_image(img, lv.width, lv.height)) for lv in levels]
+        return sparse_from_levels(maps, levels, self.stride, n, self.cfg, (w, h),
+                                  describe=lambda li, xy: self.describe(maps[li], xy))
 
     def detection_map(self, image: np.ndarray) -> np.ndarray:
         """det * qlt at full resolution (single scale), for figures (Fig. 9)."""

@@ -11,8 +11,8 @@ the 1x1 conv over every stride-4 pixel cost the extractor more than the whole st
 of its pixels, and each of those is a blend of 4 stride-8 pixels of ``des_8`` plus one column of ``W h``;
 so :func:`split_fine_decoder` cuts the graph before the residual (its **detection graph** returns ``det``
 with the decoder's place offsets, ``des_8`` and ``h``, exact sub-graphs of the same nodes, the two maps
-channels-last) and :func:`fine_descriptors` computes the residual, the normalisation and the bilinear blend
-at the keypoints in numpy. The result equals the dense graph's sampled descriptors to float32 rounding.
+channels-last) and :func:`~astrofeat.extract.fine.fine_descriptors` computes the residual, the normalisation and
+the bilinear blend at the keypoints in numpy. The result equals the dense graph's sampled descriptors to float32 rounding.
 
 A graph whose ``des`` is not ``normalise(Resize(x) + Conv1x1(y))`` returns None and runs whole. Nothing
 here imports torch.
@@ -23,7 +23,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from astrofeat.extract.detect import bilinear_cells, interpolate_corners
 from astrofeat.extract.onnx_head import _attrs, _constant_ones, _detection_graph, _GraphIndex, _normalisation_eps
 
 
@@ -82,45 +81,3 @@ def split_fine_decoder(model) -> FineGraphs | None:
     return FineGraphs(detection=_detection_graph(model, [coarse, hidden], with_qlt=not ones, channels_last=True),
                       coarse=coarse, hidden=hidden, weight=np.ascontiguousarray(w[:, :, 0, 0], np.float32),
                       bias=bias, eps=float(eps), qlt_ones=ones)
-
-
-def upsample_taps(index: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The two stride-8 indices and the weight of the second that a 2x bilinear upsampling (half-pixel
-    centres, clamped; ``F.interpolate(..., align_corners=False)``, ONNX ``Resize`` half_pixel) blends at
-    stride-4 ``index (K,)`` of a map ``size`` long: ``i0, i1 (K,) int64``, ``lam (K,) float32``."""
-    src = np.maximum((index + 0.5) / 2.0 - 0.5, 0.0)
-    i0 = np.minimum(np.floor(src).astype(np.int64), size - 1)
-    return i0, np.minimum(i0 + 1, size - 1), (src - i0).astype(np.float32)
-
-
-def fine_descriptors(coarse: np.ndarray, hidden: np.ndarray, weight: np.ndarray, bias: np.ndarray, eps: float,
-                     xy: np.ndarray) -> np.ndarray:
-    """Descriptors ``(n, D)`` float32 at level pixels ``xy (n, 2)``: the decoder's map ``normalise(up2(coarse)
-    + weight @ hidden + bias)`` on the stride-4 pixels bilinear sampling reads
-    (:func:`~astrofeat.extract.detect.bilinear_cells`), blended there and normalised as
-    :func:`~astrofeat.extract.detect.sample_descriptors` does on the dense map.
-
-    coarse: ``des_8 (H/8, W/8, D)`` before the residual (the filter already applied); hidden: ``h (H/4, W/4, E)``;
-    both channels-last, so that every gather reads whole rows.
-    """
-    h8, w8, d = coarse.shape
-    h4, w4, e = hidden.shape
-    if (h4, w4) != (2 * h8, 2 * w8) or weight.shape != (d, e):
-        raise ValueError(f"fine_descriptors: des_8 {coarse.shape}, h {hidden.shape} (channels-last) and W "
-                         f"{weight.shape} do not fit a 2x decoder")
-    if len(xy) == 0:
-        return np.zeros((0, d), np.float32)
-    u0, v0, u1, v1, fu, fv = bilinear_cells(xy, 4, h4, w4)
-    corner = np.stack([v0 * w4 + u0, v0 * w4 + u1, v1 * w4 + u0, v1 * w4 + u1])  # (4, n)
-    pixels, rows = np.unique(corner, return_inverse=True)  # the K stride-4 pixels read; each corner's row
-    py, px = np.divmod(pixels, w4)
-    y0, y1, ly = upsample_taps(py, h8)
-    x0, x1, lx = upsample_taps(px, w8)
-    ly, lx = ly[:, None], lx[:, None]
-    c8 = coarse.reshape(h8 * w8, d)
-    up = ((1 - ly) * ((1 - lx) * c8[y0 * w8 + x0] + lx * c8[y0 * w8 + x1])
-          + ly * ((1 - lx) * c8[y1 * w8 + x0] + lx * c8[y1 * w8 + x1]))  # (K, D)
-    q = up + hidden.reshape(h4 * w4, e)[pixels] @ weight.T + bias
-    q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), np.float32(eps))
-    rows = rows.reshape(corner.shape)
-    return interpolate_corners(q[rows[0]], q[rows[1]], q[rows[2]], q[rows[3]], fu, fv)

@@ -379,7 +379,7 @@ def head_cells(xy: np.ndarray, stride: int, hs: int, ws: int, kernel: int, blur:
     None, or with ``blur`` ``(9, K)`` the rows of ``cells`` of each sampled cell's 3x3 neighbours (row-major,
     clamped at the edges, as an edge-replicating pad) while ``cells`` are those neighbourhoods' S cells.
     """
-    from astrofeat.extract.detect import bilinear_cells
+    from astrofeat.extract.sampling import bilinear_cells
 
     u0, v0, u1, v1, fu, fv = bilinear_cells(xy, stride, hs, ws)
     corner_cells = np.stack([v0 * ws + u0, v0 * ws + u1, v1 * ws + u0, v1 * ws + u1])  # (4, n)

@@ -19,9 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from astrofeat.extract.config import DetectConfig
-from astrofeat.extract.detect import DenseExtractor, feature_budget, resize_image, sparse_from_levels
+from astrofeat.extract.detect import DenseExtractor
 from astrofeat.extract.onnx_graph import DEFAULT_SIZE_MULTIPLE, META_PREFIX, OUTPUT_NAMES
-from astrofeat.features import Features, as_float_image
 from astrofeat.io import file_sha256
 
 
@@ -196,7 +195,7 @@ class OnnxExtractor(DenseExtractor):
         Cell graph: the head on the cells bilinear sampling reads, blended there as :func:`sample_descriptors`
         blends the dense map (the cell graph does both, in float32). Decoder: :func:`fine_descriptors`."""
         if self.fine is not None:
-            from astrofeat.extract.onnx_fine import fine_descriptors
+            from astrofeat.extract.fine import fine_descriptors
 
             g = self.fine
             return fine_descriptors(maps["coarse"], maps["hidden"], g.weight, g.bias, g.eps, xy)
@@ -219,18 +218,6 @@ class OnnxExtractor(DenseExtractor):
         self.cell_run_seconds[0] += time.perf_counter() - t
         self.cell_run_seconds[1] += time.process_time() - c0
         return desc
-
-    def extract(self, image: np.ndarray) -> Features:
-        """As :meth:`DenseExtractor.extract`; when :attr:`sparse`, descriptors are computed only where needed."""
-        if not self.sparse:
-            return super().extract(image)
-        img = as_float_image(image)
-        h, w = img.shape
-        n = feature_budget(w, h, self.cfg.density, self.cfg.max_features)
-        levels = self.levels(w, h)
-        maps = [self.detection_maps(resize_image(img, lv.width, lv.height)) for lv in levels]
-        return sparse_from_levels(maps, levels, self.stride, n, self.cfg, (w, h),
-                                  describe=lambda li, xy: self.describe(maps[li], xy))
 
     def __repr__(self) -> str:
         return f"OnnxExtractor({str(self.path)!r}, threads={self.threads}, precision={self.precision!r})"

@@ -67,10 +67,14 @@ class FineDecoder(nn.Module):
             nn.init.zeros_(conv.weight)
             nn.init.zeros_(conv.bias)
 
+    def hidden(self, f4: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        """``h (B, E, H/4, W/4)`` from the stem's map and the stride-8 map."""
+        up = F.interpolate(self.top(f), size=f4.shape[-2:], mode="bilinear", align_corners=False)
+        return self.depthwise(self.act(self.norm(self.lateral(f4) + up)))
+
     def forward(self, f4: torch.Tensor, f: torch.Tensor, des8: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(des (B, D, H/4, W/4), place logits (B, 1, H, W))`` from the two maps and the stride-8 descriptors."""
-        up = F.interpolate(self.top(f), size=f4.shape[-2:], mode="bilinear", align_corners=False)
-        h = self.depthwise(self.act(self.norm(self.lateral(f4) + up)))
+        h = self.hidden(f4, f)
         des = F.interpolate(des8, size=f4.shape[-2:], mode="bilinear", align_corners=False) + self.descriptor(h)
         return des, F.pixel_shuffle(self.place(h), 4)
 
@@ -224,7 +228,11 @@ class LAFE(DenseFeatureNet):
         des = self.descriptor(g)
         return blur3(des, self.blur) if self.config.desc_blur else des
 
-    def forward(self, x: torch.Tensor, raw: bool = False) -> dict[str, torch.Tensor]:
+    def forward(self, x: torch.Tensor, raw: bool = False, sparse: bool = False) -> dict[str, torch.Tensor]:
+        """The contract's maps (``raw``: the losses' dict). ``sparse`` (with ``fine``; inference): no dense
+        stride-4 descriptor map but what :func:`~astrofeat.extract.fine.fine_descriptors` reads at keypoints,
+        ``det``, ``qlt``, ``coarse`` = the raw stride-8 map ``(B, D, H/8, W/8)`` and ``hidden`` = the decoder's
+        ``h (B, E, H/4, W/4)``."""
         self.check_input(x)
         if self.config.input_norm == "lit_mean":
             x = lit_mean_scale(x, self.config.input_norm_level, self.config.input_norm_floor)
@@ -238,6 +246,10 @@ class LAFE(DenseFeatureNet):
         if self.context is not None:  # (B, C, H/16, W/16) -> (B, C, H/8, W/8), added to the head's input
             g = f + F.interpolate(self.context(f), size=f.shape[-2:], mode="bilinear", align_corners=False)
         des = self.descriptor_map(g)
+        if self.fine is not None and sparse:
+            h = self.fine.hidden(f4, f)
+            det = softplus_score(det_logits + F.pixel_shuffle(self.fine.place(h), 4))
+            return {"det": det, "qlt": torch.ones_like(det), "coarse": des, "hidden": h}
         if self.fine is not None:  # (B, D, H/4, W/4) and a logit offset per pixel of each 4x4 cell
             des, place = self.fine(f4, f, des)
             det_logits = det_logits + place
