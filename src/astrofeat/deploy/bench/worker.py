@@ -88,11 +88,12 @@ def _extract_timed(ex, img: np.ndarray, job: dict, clock: _Clock):
         return feats
     maps = ex.detection_maps(img)  # ONNX Runtime; LAFE's descriptors computed at the keypoints only
     clock.tick("inference")
-    before = tuple(ex.cell_run_seconds)
+    cell = getattr(ex, "cell_run_seconds", [0.0, 0.0])  # ONNX Runtime's cell graph is network time
+    before = tuple(cell)
     feats = sparse_from_levels([maps], [level], ex.stride, n, ex.cfg, (size, size),
                                describe=lambda li, xy: ex.describe(maps, xy))
     clock.tick("sparse")
-    clock.move(ex.cell_run_seconds[0] - before[0], ex.cell_run_seconds[1] - before[1], "sparse", "inference")
+    clock.move(cell[0] - before[0], cell[1] - before[1], "sparse", "inference")
     return feats
 
 
