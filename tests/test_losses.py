@@ -760,6 +760,13 @@ def test_batch_negatives_contrast_every_keypoint_of_the_batch():
     one = (s[:1], t[:1], held[:1], 0.1)
     assert float(infonce_over_batch(*one)) == pytest.approx(float(infonce_per_image(*one)), rel=1e-6)
     assert float(infonce_over_batch(s, t, held, 0.1)) > float(infonce_per_image(s, t, held, 0.1))
+    # formed a few rows at a time (validation on whole images): the same loss and the same gradient
+    s1, s2 = s.clone().requires_grad_(), s.clone().requires_grad_()
+    whole, chunked = infonce_over_batch(s1, t, held, 0.1), infonce_over_batch(s2, t, held, 0.1, rows=3)
+    assert float(chunked) == pytest.approx(float(whole), rel=1e-6)
+    whole.backward()
+    chunked.backward()
+    torch.testing.assert_close(s2.grad, s1.grad, rtol=1e-5, atol=1e-7)
     cfg = DistillLossConfig(detection_target="cell", descriptor_target="peak", descriptor_cells="held",
                             descriptor_loss="infonce", descriptor_negatives="batch")
     assert cfg.descriptor_negatives == "batch"

@@ -385,17 +385,24 @@ def infonce_per_image(des_s: Tensor, des_t: Tensor, held: Tensor, temperature: f
     return torch.stack(losses).sum() / held.sum().clamp_min(1)
 
 
-def infonce_over_batch(des_s: Tensor, des_t: Tensor, held: Tensor, temperature: float) -> Tensor:
+def infonce_over_batch(des_s: Tensor, des_t: Tensor, held: Tensor, temperature: float, rows: int = 4096) -> Tensor:
     """As :func:`infonce_per_image`, with every held cell of the batch as a negative: mean over the held
-    cells of ``-log softmax_k(<s_c, t_k> / T)[c]``, ``k`` over all held cells of all images."""
+    cells of ``-log softmax_k(<s_c, t_k> / T)[c]``, ``k`` over all held cells of all images. The ``(n, n)``
+    logits are formed ``rows`` at a time: validation on whole 512² images (16 pairs: up to 131 072 stride-8
+    cells) would need ~17 GB for the full matrix, and a session-23 run was killed there (18.7 GB resident
+    beside another run); with gradients the chunks are kept for backward anyway."""
     d = des_s.shape[1]
     m = held[:, 0].reshape(-1)
     if int(m.sum()) < 2:
         return des_s.sum() * 0.0
     s = des_s.permute(0, 2, 3, 1).reshape(-1, d)[m]  # (n, D)
     t = des_t.permute(0, 2, 3, 1).reshape(-1, d)[m]
-    logits = s @ t.t() / temperature
-    return F.cross_entropy(logits, torch.arange(logits.shape[0], device=logits.device))
+    total = des_s.new_zeros(())
+    for i in range(0, s.shape[0], rows):
+        logits = s[i:i + rows] @ t.t() / temperature  # (rows, n)
+        target = torch.arange(i, i + logits.shape[0], device=logits.device)
+        total = total + F.cross_entropy(logits, target, reduction="sum")
+    return total / s.shape[0]
 
 
 def log_odds(k: Tensor, eps: float = 1e-6) -> Tensor:
