@@ -311,8 +311,9 @@ class DenseExtractor:
     @property
     def sparse(self) -> bool:
         """Whether descriptors are computed at the keypoints (:meth:`detection_maps` + :meth:`describe`) instead
-        of sampled from a dense map: LAFE's stride-4 decoder (extract/fine.py)."""
-        return getattr(self.model, "fine", None) is not None
+        of sampled from a dense map: a model that declares ``sparse_descriptors`` (LAFE's stride-4 decoder,
+        extract/fine.py)."""
+        return bool(getattr(self.model, "sparse_descriptors", False))
 
     def detection_maps(self, image: np.ndarray) -> dict[str, np.ndarray]:
         """``det (H, W)``, ``qlt (H, W)`` and what :meth:`describe` reads (needs :attr:`sparse`): the decoder's
@@ -331,10 +332,8 @@ class DenseExtractor:
         """Descriptors ``(n, D)`` at level pixels ``xy (n, 2)`` from :meth:`detection_maps`' ``maps``."""
         from astrofeat.extract.fine import fine_descriptors
 
-        conv = self.model.fine.descriptor
-        weight = conv.weight.detach().float().cpu().numpy()[:, :, 0, 0]
-        return fine_descriptors(maps["coarse"], maps["hidden"], weight, conv.bias.detach().float().cpu().numpy(),
-                                1e-12, xy)  # F.normalize's eps, as the dense map's
+        weight, bias = (v.float().cpu().numpy() for v in self.model.descriptor_residual())
+        return fine_descriptors(maps["coarse"], maps["hidden"], weight, bias, 1e-12, xy)  # F.normalize's eps
 
     def _device(self):
         import torch

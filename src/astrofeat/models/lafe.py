@@ -222,6 +222,17 @@ class LAFE(DenseFeatureNet):
         new = {"girb": ("det_block.",), "s4place": ("place4.",)}.get(self.config.det_head, ())
         return new + (("context.",) if self.config.desc_context else ()) + (("fine.",) if self.config.fine else ())
 
+    @property
+    def sparse_descriptors(self) -> bool:
+        """Whether ``forward(sparse=True)`` applies: with the stride-4 decoder, extraction computes the
+        descriptors at the keypoints (extract/fine.py) instead of reading a dense stride-4 map."""
+        return self.fine is not None
+
+    def descriptor_residual(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The decoder's 1x1 descriptor residual as ``(W (D, E), b (D,))``, detached (needs ``fine``)."""
+        conv = self.fine.descriptor
+        return conv.weight.detach()[:, :, 0, 0], conv.bias.detach()
+
     def descriptor_map(self, g: torch.Tensor) -> torch.Tensor:
         """The raw stride-8 descriptors ``(B, D, H/8, W/8)`` of the head's input ``g``, with ``desc_blur``'s
         filter if set: the map extraction reads (before the L2 normalisation and any ``fine`` residual)."""
